@@ -16,7 +16,7 @@ class FeatureConfig(StrictModel):
     n_features: int = Field(1500, ge=50, description="keypoints kept per image after bucketing")
     grid_cols: int = Field(12, ge=1, description="bucketing grid columns")
     grid_rows: int = Field(4, ge=1, description="bucketing grid rows")
-    fast_threshold: int = Field(12, ge=1, description="ORB's FAST threshold")
+    fast_threshold: int = Field(20, ge=1, description="ORB's FAST threshold")
     n_levels: int = Field(4, ge=1, description="ORB pyramid levels (more levels measured less accurate on KITTI)")
     scale_factor: float = Field(1.2, gt=1.0, description="ORB pyramid scale step")
     refine_corners: bool = Field(False, description="ORB: sub-pixel corner refinement (cv2.cornerSubPix) of the "
@@ -48,9 +48,17 @@ class TrackingConfig(StrictModel):
                                     "matching used when the motion prediction fails")
     ransac_reprojection_px: float = Field(2.5, gt=0.0)
     ransac_iterations: int = Field(100, ge=10)
+    skip_ransac_inlier_ratio: float | None = Field(0.6, gt=0.0, le=1.0, description="no RANSAC when refining the "
+                                                   "motion prediction makes this share of the matches inliers")
     min_inliers: int = Field(25, ge=6, description="fewer PnP inliers than this is a tracking loss")
     max_jump_m: float = Field(10.0, gt=0.0, description="a pose farther than this from the prediction is a loss")
     max_jump_deg: float = Field(45.0, gt=0.0)
+    align_tracks: bool = Field(True, description="move tracked keypoints to sub-pixel positions by KLT from the "
+                               "landmark's observation in the previous frame")
+    alignment_window_px: int = Field(7, ge=5, description="KLT window of that alignment")
+    max_alignment_px: float = Field(1.5, gt=0.0, description="an alignment moving a detection farther than this "
+                                    "(times its scale) is not used")
+    drop_misaligned: bool = Field(True, description="drop an association whose alignment failed")
     track_max_gap: int = Field(2, ge=0, description="frames a landmark may go unseen before its track ends")
     min_track_length: int = Field(2, ge=1, description="shorter feature tracks are not handed on")
 

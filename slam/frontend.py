@@ -43,7 +43,7 @@ from keyplaces.slam.geometry import back_project, invert, project, rotation_angl
 from keyplaces.slam.keyframes import KeyframePolicy
 from keyplaces.slam.landmarks import LandmarkStore
 from keyplaces.slam.stereo import DepthMeasurements, StereoMatcher, depth_from_rgbd
-from keyplaces.slam.tracking import estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
+from keyplaces.slam.tracking import Matches, estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
 from keyplaces.slam.types import FrameOdometry, KeyframeRecord
 from keyplaces.types import Calibration, FeatureTrack, Frame, SensorKind
 
@@ -88,6 +88,7 @@ class FrontEnd:
         self._next_keyframe_id = 0
         self._mono_reference: dict | None = None
         self._last_index = -1
+        self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
 
     # ------------------------------------------------------------------ per frame
     def process(self, frame: Frame) -> FrameOdometry:
@@ -98,9 +99,9 @@ class FrontEnd:
         keypoints alone, by a patch search around the column its landmark predicts."""
         self._check(frame)
         timing = dict.fromkeys(STEPS, 0.0)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         features = self.extractor.extract(frame.left)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         timing["features"] = t1 - t0
         T_w_pred = self._T_w_last @ self._velocity if self._started else np.eye(4)
         if len(features) < self.config.loss.min_features:
@@ -114,13 +115,16 @@ class FrontEnd:
                 result = self._initialise_metric(frame, features, depth, points_c, T_w_pred, timing)
         else:
             result = self._track(frame, features, T_w_pred, timing)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         result.ended_tracks.extend(self._end_stale_tracks(frame.index))
-        timing["bookkeeping"] += time.perf_counter() - t2
+        timing["bookkeeping"] += time.process_time() - t2
         result.timing_s = timing
         for step, seconds in timing.items():
             self.timing_s[step] += seconds
         self._last_index = frame.index
+        self._recent_left[frame.index] = frame.left
+        for index in [i for i in self._recent_left if i < frame.index - self.config.tracking.track_max_gap]:
+            del self._recent_left[index]
         return result
 
     def finish(self) -> list[FeatureTrack]:
@@ -168,7 +172,7 @@ class FrontEnd:
 
     def _depth(self, frame: Frame, features: Features, timing: dict[str, float]) -> DepthMeasurements:
         """Depth of every keypoint (stereo: right-image features and row matching), timed as "stereo"."""
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         n = len(features)
         if self.sensor is SensorKind.STEREO:
             right = self.extractor.extract(frame.right)
@@ -178,7 +182,7 @@ class FrontEnd:
                                     self.config.stereo.rgbd_virtual_baseline_m, self.config.stereo.max_depth_m)
         else:
             depth = DepthMeasurements(np.full(n, np.nan, np.float32), np.full(n, np.nan, np.float32))
-        timing["stereo"] += time.perf_counter() - t0
+        timing["stereo"] += time.process_time() - t0
         return depth
 
     def _depth_of_tracked(self, frame: Frame, features: Features, kp_ids: np.ndarray, points_w: np.ndarray,
@@ -244,19 +248,19 @@ class FrontEnd:
         n3d = int(np.isfinite(depth.depth_m).sum())
         if n3d < self.config.loss.min_init_points:
             return self._lose(frame, features, points_c, T_w_pred, f"{n3d} keypoints with depth")
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         linked, cov = self._start_segment(frame.index)
         record = self._insert_keyframe(frame, features, depth.u_right, points_c, np.full(len(features), -1, np.int64),
                                        T_w_pred, linked, cov)
         self._map_ready, self._lost, self._started = True, False, True
         self._T_w_last = record.T_w_c
-        timing["bookkeeping"] += time.perf_counter() - t0
+        timing["bookkeeping"] += time.process_time() - t0
         return self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "initializing",
                             True, record)
 
     def _track(self, frame, features, T_w_pred, timing) -> FrameOdometry:
         cfg = self.config.tracking
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         ids, positions, descriptors = self.store.active_arrays()
         tree = cKDTree(features.keypoints) if len(features) else None
         T_c_w_pred = invert(T_w_pred)
@@ -270,23 +274,23 @@ class FrontEnd:
             wide = search(T_c_w_pred, cfg.wide_search_radius_px)
             if len(wide) > len(matches):
                 matches = wide
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         timing["tracking"] += t1 - t0
         estimate = estimate_pose(positions[matches.landmark_rows], features.keypoints[matches.keypoint_ids], self.K,
                                  T_c_w_pred, cfg.ransac_reprojection_px, cfg.ransac_iterations,
-                                 self.seed + frame.index)
+                                 self.seed + frame.index, cfg.skip_ransac_inlier_ratio)
         if (estimate is None or estimate.inliers.sum() < cfg.min_inliers) and descriptors is not None:
             # The motion prediction was wrong (a sudden turn): match by appearance alone, then PnP.
-            t2 = time.perf_counter()
+            t2 = time.process_time()
             matches = match_by_descriptor(descriptors, features.descriptors, cfg.relocalise_ratio,
                                           cfg.max_descriptor_distance)
-            timing["tracking"] += time.perf_counter() - t2
+            timing["tracking"] += time.process_time() - t2
             estimate = estimate_pose(positions[matches.landmark_rows], features.keypoints[matches.keypoint_ids],
                                      self.K, T_c_w_pred, cfg.ransac_reprojection_px, 4 * cfg.ransac_iterations,
                                      self.seed + frame.index)
             if estimate is not None and estimate.inliers.sum() >= cfg.min_inliers:
                 log.info("frame %d: tracked by appearance matching after the motion prediction failed", frame.index)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         timing["pose"] += t2 - t1
         if estimate is None or estimate.inliers.sum() < cfg.min_inliers:
             n = 0 if estimate is None else int(estimate.inliers.sum())
@@ -300,12 +304,15 @@ class FrontEnd:
                               "pose jumped away from the motion prediction")
         # A second, narrower search around the measured pose finds the landmarks the prediction missed.
         matches = search(estimate.T_c_w, max(cfg.search_radius_px * 0.5, 4.0))
-        t3 = time.perf_counter()
-        timing["tracking"] += t3 - t2
+        aligned = self._align_to_previous(frame, features, ids[matches.landmark_rows], matches.keypoint_ids)
+        if not aligned.all():
+            matches = Matches(matches.landmark_rows[aligned], matches.keypoint_ids[aligned])
         kp_ids = matches.keypoint_ids
+        t3 = time.process_time()
+        timing["tracking"] += t3 - t2
         tracked_depth = self._depth_of_tracked(frame, features, kp_ids, positions[matches.landmark_rows],
                                                estimate.T_c_w)
-        t4 = time.perf_counter()
+        t4 = time.process_time()
         timing["stereo"] += t4 - t3
         refined = refine_pose_stereo(positions[matches.landmark_rows], features.keypoints[kp_ids],
                                      tracked_depth.u_right, features.scales[kp_ids], self.K, self.adjuster.baseline_m,
@@ -321,7 +328,7 @@ class FrontEnd:
         else:
             # The wider match set did not refine better: keep the RANSAC inliers of the first search.
             inlier_rows, inlier_kps = first_rows[estimate.inliers], first_kps[estimate.inliers]
-        t5 = time.perf_counter()
+        t5 = time.process_time()
         timing["pose"] += t5 - t4
         landmark_ids = np.full(len(features), -1, np.int64)
         landmark_ids[inlier_kps] = ids[inlier_rows]
@@ -332,7 +339,7 @@ class FrontEnd:
         self._T_w_last = T_w_c
         n_tracked = len(inlier_kps)
         reason = self._keyframe_reason(frame.index, landmark_ids, features, T_w_c)
-        timing["tracking"] += time.perf_counter() - t5
+        timing["tracking"] += time.process_time() - t5
         if reason is not None and self.sensor is not SensorKind.MONO:
             full = self._depth(frame, features, timing)
             # the full row search measures the new keypoints; the tracked ones keep a measurement either way
@@ -345,15 +352,50 @@ class FrontEnd:
         if reason is None:
             return self._output(frame, features, points_c, landmark_ids, T_w_c, "tracked", True, n_tracked=n_tracked)
         log.debug("frame %d: keyframe (%s)", frame.index, reason)
-        t6 = time.perf_counter()
+        t6 = time.process_time()
         record = self._insert_keyframe(frame, features, u_right, points_c, landmark_ids, T_w_c, False, None)
-        timing["bookkeeping"] += time.perf_counter() - t6
-        t7 = time.perf_counter()
+        timing["bookkeeping"] += time.process_time() - t6
+        t7 = time.process_time()
         self._adjust(record)
-        timing["bundle_adjustment"] += time.perf_counter() - t7
+        timing["bundle_adjustment"] += time.process_time() - t7
         self._T_w_last = record.T_w_c
         return self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "tracked", True,
                             record, n_tracked)
+
+    def _align_to_previous(self, frame: Frame, features: Features, landmark_ids: np.ndarray,
+                           kp_ids: np.ndarray) -> np.ndarray:
+        """Sub-pixel positions for the tracked keypoints kp_ids (M,) of landmarks landmark_ids (M,):
+        each detection is moved to where pyramidal KLT carries the landmark's last observation (in
+        one of the last few frames) into this frame, starting from the detection, so that a track
+        follows one image point rather than re-detected, pixel-quantised corners.
+
+        Returns (M,) bool: False where KLT failed or moved the detection farther than
+        max_alignment_px times its scale (the detection is then another corner than the track's:
+        the caller drops that association); True where aligned or where no earlier image is kept."""
+        cfg = self.config.tracking
+        keep = np.ones(len(kp_ids), dtype=bool)
+        if not cfg.align_tracks or len(kp_ids) == 0 or not self._recent_left:
+            return keep
+        landmarks = self.store.landmarks
+        last_seen = np.array([landmarks[lm_id].last_seen for lm_id in landmark_ids.tolist()], np.int64)
+        w = cfg.alignment_window_px
+        for index, image in self._recent_left.items():
+            rows = np.flatnonzero(last_seen == index)
+            if len(rows) == 0:
+                continue
+            prev_xy = np.array([landmarks[int(landmark_ids[k])].keypoints[-1] for k in rows],
+                               np.float32).reshape(-1, 1, 2)
+            detected = features.keypoints[kp_ids[rows]]
+            moved, status, _ = cv2.calcOpticalFlowPyrLK(
+                image, frame.left, prev_xy, detected.reshape(-1, 1, 2).copy(), winSize=(w, w), maxLevel=0,
+                criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.01),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            moved = moved.reshape(-1, 2)
+            shift = np.linalg.norm(moved - detected, axis=1)
+            ok = (status.ravel() == 1) & (shift <= cfg.max_alignment_px * features.scales[kp_ids[rows]])
+            features.keypoints[kp_ids[rows[ok]]] = moved[ok]
+            keep[rows[~ok]] = not cfg.drop_misaligned
+        return keep
 
     def _keyframe_reason(self, index, landmark_ids, features, T_w_c) -> str | None:
         ref = self._last_keyframe
@@ -464,7 +506,7 @@ class FrontEnd:
         cfg = self.config.mono
         ref = self._mono_reference
         nothing = np.full(len(features), -1, np.int64)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         chain = self._follow_reference(frame) if ref is not None else None
         if chain is None or frame.index - ref["frame"].index > cfg.max_init_frames:
             # (Re)start the reference here: its keypoints are followed frame to frame by KLT until the
@@ -473,7 +515,7 @@ class FrontEnd:
                                     "rows": np.arange(len(features)), "positions": features.keypoints.copy(),
                                     "image": frame.left}
             self._T_w_last = T_w_pred
-            timing["tracking"] += time.perf_counter() - t0
+            timing["tracking"] += time.process_time() - t0
             status = "predicted" if self._lost else "initializing"
             return self._output(frame, features, points_c, nothing, T_w_pred, status, False)
         # The geometry comes from all followed points; landmarks from those landing on a keypoint.
@@ -489,7 +531,7 @@ class FrontEnd:
             X_ref, good = self._triangulate(ref["features"].keypoints[ia].astype(np.float64),
                                             features.keypoints[ib].astype(np.float64), np.eye(4), T_cur_ref)
             two_view = (T_cur_ref, good, X_ref[good].astype(np.float32)) if good.sum() >= cfg.init_min_inliers else None
-        timing["tracking"] += time.perf_counter() - t0
+        timing["tracking"] += time.process_time() - t0
         if two_view is None:
             status = "predicted" if self._lost else "initializing"
             return self._output(frame, features, points_c, nothing, T_w_pred, status, False)

@@ -1,7 +1,8 @@
 """The front end's state as plain arrays and JSON metadata (for `keyplaces.state`), and back.
 
 Everything a FrontEnd learns while it runs: keyframe records, landmarks with their open tracks,
-the covisibility graph, the bundle-adjustment window, the motion model, the segments, every
+the covisibility graph, the bundle-adjustment window, the motion model, the left images of the
+last few frames (the tracks' sub-pixel alignment starts from them), the segments, every
 frame's reference for `trajectory()`, and the mono start's reference frame while one is pending.
 The extractor, stereo matcher, adjuster and keyframe policy hold no learned state; they come from
 the config (RANSAC is seeded per frame from the run seed, so there is no RNG state to keep).
@@ -87,6 +88,9 @@ def front_end_state_arrays(front_end: FrontEnd) -> tuple[dict[str, np.ndarray], 
         "window": np.array(fe._window, np.int64),
         "T_w_last": np.asarray(fe._T_w_last, np.float64),
         "velocity": np.asarray(fe._velocity, np.float64),
+        "recent_left_frame": np.array(sorted(fe._recent_left), np.int64),
+        "recent_left": np.array([fe._recent_left[i] for i in sorted(fe._recent_left)], np.uint8).reshape(
+            -1, fe.calibration.height, fe.calibration.width),
     })
     meta = {
         "segments": fe.segments,
@@ -193,6 +197,9 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
     fe._window = [int(i) for i in arrays.get("window", np.int64, (None,))]
     fe._T_w_last = arrays.get("T_w_last", np.float64, (4, 4)).copy()
     fe._velocity = arrays.get("velocity", np.float64, (4, 4)).copy()
+    recent = arrays.get("recent_left_frame", np.int64, (None,))
+    images = arrays.get("recent_left", np.uint8, (len(recent), fe.calibration.height, fe.calibration.width))
+    fe._recent_left = {int(i): image.copy() for i, image in zip(recent, images)}
     fe.segments = [dict(s) for s in meta["segments"]]
     fe.timing_s = {step: float(meta["timing_s"].get(step, 0.0)) for step in fe.timing_s}
     last = meta["last_keyframe"]

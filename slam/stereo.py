@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from keyplaces.slam.config import StereoConfig
@@ -101,11 +102,13 @@ class StereoMatcher:
 
     def guided(self, left_xy: np.ndarray, predicted_u_right: np.ndarray, left_image: np.ndarray,
                right_image: np.ndarray, search_px: int) -> DepthMeasurements:
-        """Depth of keypoints whose right column is predicted (from a tracked landmark), measured by the
-        SAD patch search within search_px of the prediction: no right-image features are needed.
+        """Depth of keypoints whose right column is predicted (from a tracked landmark), measured by
+        Lucas-Kanade alignment of the left patch in the right image started at the prediction (a
+        sub-pixel left position gives a sub-pixel disparity): no right-image features are needed.
 
         left_xy: (M, 2) float32, predicted_u_right: (M,) float32. Returns (M,) depth and u_right, NaN
-        where the search found no interior minimum or the disparity is out of range."""
+        where the alignment failed, left the row (rectified images: more than row_tolerance_px),
+        moved more than search_px from the prediction, or the disparity is out of range."""
         cfg = self.config
         m = len(left_xy)
         depth = np.full(m, np.nan, dtype=np.float32)
@@ -113,7 +116,17 @@ class StereoMatcher:
         valid = np.flatnonzero(np.isfinite(predicted_u_right))
         if len(valid) == 0:
             return DepthMeasurements(depth, u_right)
-        d, ok = self._subpixel(left_xy[valid], predicted_u_right[valid], left_image, right_image, search_px)
+        start = np.ascontiguousarray(left_xy[valid], dtype=np.float32).reshape(-1, 1, 2)
+        guess = start.copy()
+        guess[:, 0, 0] = predicted_u_right[valid]
+        w = 2 * cfg.subpixel_window_px + 1
+        found, status, _ = cv2.calcOpticalFlowPyrLK(
+            left_image, right_image, start, guess, winSize=(w, w), maxLevel=0,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        found = found.reshape(-1, 2)
+        d = (left_xy[valid, 0] - found[:, 0]).astype(np.float32)
+        ok = ((status.ravel() == 1) & (np.abs(found[:, 1] - left_xy[valid, 1]) <= cfg.row_tolerance_px)
+              & (np.abs(found[:, 0] - predicted_u_right[valid]) <= search_px))
         z = self.fx * self.baseline_m / np.maximum(d, 1e-6)
         ok &= (d >= max(cfg.min_disparity_px, 1e-3)) & (d <= cfg.max_disparity_px) & (z <= cfg.max_depth_m)
         depth[valid[ok]] = z[ok]

@@ -96,13 +96,21 @@ class PoseEstimate:
 
 
 def estimate_pose(points_w: np.ndarray, keypoints: np.ndarray, K: np.ndarray, T_c_w_guess: np.ndarray,
-                  reprojection_px: float, iterations: int, seed: int) -> PoseEstimate | None:
+                  reprojection_px: float, iterations: int, seed: int,
+                  guess_inlier_ratio: float | None = None) -> PoseEstimate | None:
     """PnP + RANSAC from a guess, then LM refinement on the inliers and a re-selection of inliers.
 
-    points_w: (M, 3) float64; keypoints: (M, 2) float32. None when no consistent pose is found.
+    guess_inlier_ratio: first refine from the guess alone (the matches within twice reprojection_px
+    of it as the first inliers); when at least this share of the matches end up inliers, the guess
+    was good and RANSAC is skipped. points_w: (M, 3) float64; keypoints: (M, 2) float32. None when
+    no consistent pose is found.
     """
     if len(points_w) < 6:
         return None
+    if guess_inlier_ratio is not None:
+        from_guess = refine_pose(points_w, keypoints, K, T_c_w_guess, reprojection_px)
+        if from_guess is not None and from_guess.inliers.sum() >= guess_inlier_ratio * len(points_w):
+            return from_guess
     obj = np.ascontiguousarray(points_w, dtype=np.float64)
     img = np.ascontiguousarray(keypoints, dtype=np.float64)
     rvec, tvec = rvec_tvec_from_pose(T_c_w_guess)
