@@ -204,3 +204,61 @@ def test_config_builds_the_model_and_rejects_a_fold_in_wider_than_the_window():
     assert (model.n_topics, model.window, model.fold_in, model.seed) == (7, 200, 20, 9)
     with pytest.raises(ValueError, match="fold_in"):
         TopicsConfig(window=10, fold_in=20)
+
+
+def _dense_expected_counts(X, theta, phi):
+    """Reference E-step through the explicit (n_docs, n_words, K) posterior (small inputs only)."""
+    joint = theta[:, None, :] * phi[None, :, :]
+    posterior = joint / joint.sum(axis=2, keepdims=True)
+    weighted = X.toarray()[:, :, None] * posterior
+    mask = X.toarray() > 0
+    return weighted.sum(axis=1), weighted.sum(axis=0), float((X.toarray()[mask] * np.log(joint.sum(axis=2)[mask])).sum())
+
+
+def test_sparse_e_step_kernels_match_the_explicit_posterior():
+    from keyplaces.topics.em import SparseCounts, e_step
+
+    corpus = planted_corpus(60, 300, 4, doc_length=80, seed=2)
+    rng = np.random.default_rng(0)
+    theta, phi = rng.dirichlet(np.ones(4), size=60), rng.dirichlet(np.ones(300), size=4).T
+    n_dz, n_wz, ll = _dense_expected_counts(corpus.X, theta, phi)
+    for use_row_loop in (True, False):
+        counts = SparseCounts(corpus.X)
+        if not use_row_loop:  # the vectorised path for matrices of short rows
+            counts = SparseCounts(corpus.X)
+            counts.use_row_loop, counts.rows = False, np.repeat(np.arange(60), np.diff(corpus.X.indptr))
+        got = e_step(counts, theta, phi)
+        np.testing.assert_allclose(got.n_dz, n_dz, rtol=1e-10)
+        np.testing.assert_allclose(got.n_wz, n_wz, rtol=1e-10, atol=1e-14)
+        assert got.log_likelihood == pytest.approx(ll, rel=1e-12)
+    # a zero weight leaves its entry out: the same as deleting it from the matrix
+    weights = corpus.X.data.copy()
+    weights[::3] = 0.0
+    dropped = corpus.X.copy()
+    dropped.data = weights.copy()
+    dropped.eliminate_zeros()
+    with_weights = e_step(corpus.X, theta, phi, weights=weights)
+    reference = e_step(dropped, theta, phi)
+    np.testing.assert_allclose(with_weights.n_dz, reference.n_dz, rtol=1e-12)
+    np.testing.assert_allclose(with_weights.n_wz, reference.n_wz, rtol=1e-12, atol=1e-300)
+
+
+def test_fixed_phi_em_with_cached_gather_equals_the_plain_loop(monkeypatch):
+    from keyplaces.topics import em
+
+    corpus = planted_corpus(50, 400, 5, doc_length=150, seed=4)
+    theta0 = em.normalise_rows(np.zeros((50, 5)))
+    cached = em.run_em(corpus.X, theta0, corpus.p_w_z, 30, 1e-8, fix_phi=True)
+    monkeypatch.setattr(em, "_MAX_CACHED_ENTRIES", 0)
+    plain = em.run_em(corpus.X, theta0, corpus.p_w_z, 30, 1e-8, fix_phi=True)
+    np.testing.assert_array_equal(cached[0], plain[0])
+    assert cached[2] == plain[2] and np.all(np.diff(plain[2]) >= 0)
+
+
+def test_parameters_never_go_subnormal():
+    X = planted_place_stream(n_places=10, frames_per_place=30, laps=1, n_topics=10, n_words=800,
+                             doc_length=100, seed=1).X
+    model = IncrementalPLSI(10, window=200, fold_in=50, seed=0).partial_fit(X)
+    for values in (model.p_w_z_, model.p_z_d_):
+        assert not np.any((values > 0) & (values < np.finfo(np.float64).tiny))
+    np.testing.assert_allclose(model.p_w_z_.sum(axis=0), 1.0, rtol=1e-12)

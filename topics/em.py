@@ -10,7 +10,12 @@ q(d,w) = sum_z theta[d,z] phi[w,z] is never stored: its expected counts are
 
 with R the sparse matrix f(d,w) / q(d,w) on X's nonzeros. Work and memory are O(nnz * K); no dense
 documents x words (x topics) array is ever formed. The same kernel serves the symmetric form of
-equations (9) and (11) of the paper by passing p(d|z) and p(z|w) in the roles of phi and theta.
+equations (9) and (11) of the paper by passing p(d|z) and p(z|w) in the roles of theta and phi.
+
+The E-step walks the documents: for document d it gathers the rows of phi of d's words once,
+P_d = phi[words(d)] (n_d, K), and uses that block for both q(d, .) = P_d @ theta[d] and
+(R @ phi)[d] = r_d @ P_d, two BLAS matrix-vector products on a block that stays in cache. R.T @ theta
+is scipy's CSC product on R's transposed view (no transpose is built). Everything is float64.
 """
 
 from __future__ import annotations
@@ -22,6 +27,13 @@ import scipy.sparse as sp
 
 # Floor on q(d, w): a word a model gives exactly zero probability would otherwise make log(0).
 _Q_FLOOR = 1e-300
+# Parameters below this are 0: any product of two others stays a normal float (see _flush_tiny).
+_PARAMETER_FLOOR = 1e-100
+# Below this many entries per row on average, the per-row loop's Python overhead outweighs the
+# gathers it saves: the E-step then gathers in vectorised chunks instead.
+_MIN_ROW_NNZ_FOR_LOOP = 24
+# Largest phi[X.indices] (entries) a fixed-phi EM keeps gathered across its iterations (32 MB).
+_MAX_CACHED_ENTRIES = 1 << 22
 
 
 @dataclass
@@ -40,21 +52,62 @@ def row_index(X: sp.csr_matrix) -> np.ndarray:
 
 
 class SparseCounts:
-    """A CSR count matrix with the index arrays every E-step needs, computed once.
+    """A CSR count matrix with what every E-step on it needs, computed once per matrix.
 
-    X: (n_docs, n_words) CSR float64 with sorted indices. rows: (nnz,) document of each entry.
-    The transpose's structure and the permutation taking X's entries to it let R.T @ theta run
-    as a CSR product without re-transposing each iteration.
+    X: (n_docs, n_words) CSR float64 with sorted indices. bounds: the row pointer as Python ints;
+    row_words: one (n_d,) view of X.indices per row; rows: (nnz,) row of each entry (only for
+    matrices of short rows, which take the vectorised path); the scratch buffers of the E-step.
     """
 
     def __init__(self, X: sp.csr_matrix):
         self.X = X
-        self.rows = row_index(X)
-        order = sp.csr_matrix((np.arange(X.nnz, dtype=np.float64), X.indices, X.indptr), shape=X.shape)
-        transposed = order.T.tocsr()
-        self.transpose_order = transposed.data.astype(np.int64)
-        self.transpose_indices = transposed.indices
-        self.transpose_indptr = transposed.indptr
+        self.row_lengths = np.diff(X.indptr)
+        self.use_row_loop = X.nnz >= _MIN_ROW_NNZ_FOR_LOOP * max(X.shape[0], 1)
+        if self.use_row_loop:
+            self.bounds = X.indptr.tolist()
+            self.row_words = np.split(X.indices, X.indptr[1:-1])
+            self.nonempty_rows = np.flatnonzero(self.row_lengths).tolist()
+            self.rows = None
+        else:
+            self.rows = row_index(X)
+        self._block = np.empty((0, 0))
+
+    def block_buffer(self, n_topics: int) -> np.ndarray:
+        """(max row length, n_topics) float64 scratch for the gathered rows of phi."""
+        longest = int(self.row_lengths.max()) if self.row_lengths.size else 0
+        if self._block.shape != (longest, n_topics):
+            self._block = np.empty((longest, n_topics))
+        return self._block
+
+
+def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray,
+              gathered: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q (nnz,), ratio (nnz,), R @ phi (n_docs, K)) one document at a time (see the module doc).
+
+    gathered: (nnz, K) phi[X.indices] when phi is fixed across calls (cached by the caller), else
+    None and each document's rows of phi are gathered into a scratch block.
+    """
+    X = counts.X
+    q = np.empty(X.nnz)
+    ratio = np.empty(X.nnz)
+    r_phi = np.zeros((X.shape[0], theta.shape[1]))
+    buffer = counts.block_buffer(theta.shape[1]) if gathered is None else None
+    bounds, row_words = counts.bounds, counts.row_words
+    take, dot, maximum, divide = phi.take, np.dot, np.maximum, np.divide
+    for d in counts.nonempty_rows:
+        start, stop = bounds[d], bounds[d + 1]
+        if gathered is None:
+            block = buffer[: stop - start]
+            take(row_words[d], axis=0, out=block, mode="clip")  # "raise" would buffer `out`
+        else:
+            block = gathered[start:stop]
+        q_d = q[start:stop]
+        r_d = ratio[start:stop]
+        dot(block, theta[d], out=q_d)
+        maximum(q_d, _Q_FLOOR, out=q_d)
+        divide(weights[start:stop], q_d, out=r_d)
+        dot(r_d, block, out=r_phi[d])
+    return q, ratio, r_phi
 
 
 def _pairwise_dot(theta: np.ndarray, phi: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -67,44 +120,64 @@ def _pairwise_dot(theta: np.ndarray, phi: np.ndarray, rows: np.ndarray, cols: np
     return q
 
 
-def _ratios(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, float]:
+def _vectorised(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same triple as `_row_loop` for matrices of many short rows."""
     X = counts.X
     q = _pairwise_dot(theta, phi, counts.rows, X.indices)
     np.maximum(q, _Q_FLOOR, out=q)
-    return X.data / q, float(X.data @ np.log(q))
+    ratio = weights / q
+    r_phi = sp.csr_matrix((ratio, X.indices, X.indptr), shape=X.shape) @ phi
+    return q, ratio, r_phi
 
 
-def e_step(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray,
-           need_words: bool = True) -> ExpectedCounts:
-    """Expected counts n(d,z), n(w,z) of counts.X under theta (n_docs, K), phi (n_words, K)."""
+def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndarray,
+           need_words: bool = True, weights: np.ndarray | None = None) -> ExpectedCounts:
+    """Expected counts n(d,z), n(w,z) of counts.X under theta (n_docs, K), phi (n_words, K).
+
+    weights: (nnz,) float64 counts to use in place of X.data, entry for entry (a zero leaves that
+    entry out, as IpLSI's step 4 does for the block it estimates separately); None = X.data.
+    """
     if not isinstance(counts, SparseCounts):
         counts = SparseCounts(counts)
     X = counts.X
-    ratio, log_likelihood = _ratios(counts, theta, phi)
-    n_dz = theta * (sp.csr_matrix((ratio, X.indices, X.indptr), shape=X.shape) @ phi)
+    weights = X.data if weights is None else weights
+    kernel = _row_loop if counts.use_row_loop else _vectorised
+    q, ratio, r_phi = kernel(counts, theta, phi, weights)
+    log_likelihood = float(weights @ np.log(q))
+    n_dz = theta * r_phi
     if need_words:
-        R_T = sp.csr_matrix((ratio[counts.transpose_order], counts.transpose_indices,
-                             counts.transpose_indptr), shape=(X.shape[1], X.shape[0]))
-        n_wz = phi * (R_T @ theta)
+        R = sp.csr_matrix((ratio, X.indices, X.indptr), shape=X.shape)
+        n_wz = phi * (R.T @ theta)
     else:
         n_wz = np.zeros((0, theta.shape[1]))
     return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood)
 
 
+def _flush_tiny(probabilities: np.ndarray) -> np.ndarray:
+    """Probabilities below `_PARAMETER_FLOOR` set to 0, in place, so no product of two parameters
+    is subnormal (EM's multiplicative updates drive unused p(w|z) towards 0, and arithmetic on
+    subnormal floats is many times slower); they contribute nothing measurable to any q(d,w)."""
+    probabilities[probabilities < _PARAMETER_FLOOR] = 0.0
+    return probabilities
+
+
 def normalise_rows(counts: np.ndarray) -> np.ndarray:
-    """Rows scaled to sum to 1; an all-zero row (a document without evidence) becomes uniform."""
+    """Rows scaled to sum to 1; an all-zero row (a document without evidence) becomes uniform.
+    Entries below `_PARAMETER_FLOOR` become 0."""
     totals = counts.sum(axis=1, keepdims=True)
     out = np.full_like(counts, 1.0 / counts.shape[1])
     np.divide(counts, totals, out=out, where=totals > 0)
-    return out
+    return _flush_tiny(out)
 
 
 def normalise_columns(counts: np.ndarray) -> np.ndarray:
-    """Columns scaled to sum to 1; an all-zero column stays zero (a topic with no mass)."""
+    """Columns scaled to sum to 1; an all-zero column stays zero (a topic with no mass).
+    Entries below `_PARAMETER_FLOOR` become 0."""
     totals = counts.sum(axis=0, keepdims=True)
     out = np.zeros_like(counts)
     np.divide(counts, totals, out=out, where=totals > 0)
-    return out
+    return _flush_tiny(out)
 
 
 def converged(history: list[float], tol: float) -> bool:
@@ -122,9 +195,12 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
     Returns (theta, phi, log_likelihood history, expected counts of the last E-step). The history
     holds the log-likelihood of each E-step, i.e. of the parameters before each M-step; EM makes
     it non-decreasing. With fix_phi the M-step updates only theta: the fold-in of new documents
-    (step 2 of IpLSI), or, with the arguments in the symmetric roles, the fold-in of new words.
+    (step 2 of IpLSI); phi's rows of X's words are then gathered once for all iterations when
+    they fit in `_MAX_CACHED_ENTRIES`.
     """
     counts_x = X if isinstance(X, SparseCounts) else SparseCounts(X)
+    if fix_phi and counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES:
+        return _run_em_cached_phi(counts_x, theta, phi, max_iter, tol)
     history: list[float] = []
     counts = None
     for _ in range(max_iter):
@@ -138,6 +214,43 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
     return theta, phi, history, counts
 
 
+def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
+                       ) -> tuple[np.ndarray, np.ndarray, list[float], ExpectedCounts]:
+    """run_em(fix_phi=True) with phi[X.indices] gathered once: the same iterates, fewer gathers."""
+    X = counts_x.X
+    gathered = phi.take(X.indices, axis=0)
+    history: list[float] = []
+    counts = None
+    for _ in range(max_iter):
+        q, _, r_phi = _row_loop(counts_x, theta, phi, X.data, gathered)
+        counts = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])),
+                                log_likelihood=float(X.data @ np.log(q)))
+        history.append(counts.log_likelihood)
+        theta = normalise_rows(counts.n_dz)
+        if converged(history, tol):
+            break
+    return theta, phi, history, counts
+
+
+def fold_in_words(X: sp.csr_matrix | SparseCounts, p_d_z: np.ndarray, p_z_w: np.ndarray, max_iter: int,
+                  tol: float) -> tuple[np.ndarray, list[float], ExpectedCounts]:
+    """EM for p(z|w) (n_words, K) of X's (n_docs, n_words) columns with p(d|z) (n_docs, K) fixed.
+
+    Equations (9) and (11) of the paper: q(d,w) = sum_z p(d|z) p(z|w); the M-step sets
+    p(z|w) to the row-normalised n(w,z). Returns (p_z_w, history, expected counts under the
+    returned p_z_w): n_dz are the counts the new words add to the documents, n_wz the words' own.
+    """
+    counts_x = X if isinstance(X, SparseCounts) else SparseCounts(X)
+    history: list[float] = []
+    for _ in range(max_iter):
+        counts = e_step(counts_x, p_d_z, p_z_w)
+        history.append(counts.log_likelihood)
+        p_z_w = normalise_rows(counts.n_wz)
+        if converged(history, tol):
+            break
+    return p_z_w, history, e_step(counts_x, p_d_z, p_z_w)
+
+
 def log_likelihood(X: sp.csr_matrix, theta: np.ndarray, phi: np.ndarray) -> float:
     """sum f(d,w) log sum_z theta[d,z] phi[w,z] over X's nonzeros."""
-    return _ratios(SparseCounts(X), theta, phi)[1]
+    return e_step(X, theta, phi, need_words=False).log_likelihood

@@ -28,7 +28,14 @@ import scipy.sparse as sp
 from keyplaces.topics.buffer import BufferedWindowModel
 from keyplaces.topics.config import TopicsConfig
 from keyplaces.topics.counts import as_counts, keep_columns, with_n_words
-from keyplaces.topics.em import e_step, normalise_columns, normalise_rows, run_em
+from keyplaces.topics.em import (
+    SparseCounts,
+    e_step,
+    fold_in_words,
+    normalise_columns,
+    normalise_rows,
+    run_em,
+)
 from keyplaces.topics.plsi import random_start
 
 logger = logging.getLogger(__name__)
@@ -138,6 +145,7 @@ class IncrementalPLSI(BufferedWindowModel):
     def _fold_in(self, X_batch: sp.csr_matrix, ids: np.ndarray) -> dict:
         K = self.n_topics
         n_words = self.n_words_
+        clock = [time.process_time()]
         X_old = with_n_words(self.X_, n_words)
         phi = np.zeros((n_words, K))
         phi[: self.p_w_z_.shape[0]] = self.p_w_z_
@@ -148,39 +156,45 @@ class IncrementalPLSI(BufferedWindowModel):
         old_words = np.asarray(X_old.getnnz(axis=0)).ravel() > 0
         phi[~old_words] = 0.0
         phi_old = normalise_columns(phi)
+        clock.append(time.process_time())
 
         # Step 2: fold in the new documents over the old words, p(w_old|z) fixed.
         X_new_old_words = keep_columns(X_batch, old_words)
         theta_new = normalise_rows(np.zeros((X_batch.shape[0], K)))
         theta_new, _, fold_history, _ = run_em(
             X_new_old_words, theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
-        new_docs_block = e_step(X_new_old_words, theta_new, phi_old)
-        n_dz_new = new_docs_block.n_dz
+        clock.append(time.process_time())
 
         # Step 3: add the new words with p(d_new|z) fixed (equations 9 and 11).
         new_words = (np.asarray(X_batch.getnnz(axis=0)).ravel() > 0) & ~old_words
         new_word_ids = np.flatnonzero(new_words)
-        n_wz = np.zeros((n_words, K))
         word_iterations = 0
         if new_word_ids.size:
             lengths = np.asarray(X_batch.sum(axis=1)).ravel()
             p_d_z_new = normalise_columns(theta_new * lengths[:, None])
-            X_words = X_batch[:, new_word_ids].T.tocsr()  # (n_new_words, n_new_docs)
             p_z_w = normalise_rows(np.zeros((new_word_ids.size, K)))
-            p_z_w, _, word_history, _ = run_em(X_words, p_z_w, p_d_z_new, self.fold_in_max_iter,
-                                               self.fold_in_tol, fix_phi=True)
+            p_z_w, word_history, words_block = fold_in_words(
+                X_batch[:, new_word_ids], p_d_z_new, p_z_w, self.fold_in_max_iter, self.fold_in_tol)
             word_iterations = len(word_history)
-            words_block = e_step(X_words, p_z_w, p_d_z_new)
-            n_wz[new_word_ids] = words_block.n_dz
-            n_dz_new = n_dz_new + words_block.n_wz
+        clock.append(time.process_time())
 
-        # Step 4: assemble p(z|w,d) from the blocks, M-step, then EM on the whole window.
-        old_block = e_step(X_old, theta_old, phi_old)
-        n_wz += old_block.n_wz + new_docs_block.n_wz
-        theta = normalise_rows(np.vstack([old_block.n_dz, n_dz_new]))
-        phi = normalise_columns(n_wz)
+        # Step 4: p(z|w,d) of the blocks old docs x old words and new docs x old words in one
+        # E-step over the window (the new docs x new words entries weighted 0: step 3 gave theirs),
+        # M-step, then EM on the whole window, every E-step on the same cached structure.
         X_window = sp.vstack([X_old, X_batch], format="csr")
-        theta, phi, history, _ = run_em(X_window, theta, phi, self.window_max_iter, self.window_tol)
+        window_counts = SparseCounts(X_window)
+        weights = X_window.data.copy()
+        first_new = X_window.indptr[X_old.shape[0]]
+        weights[first_new:][new_words[X_window.indices[first_new:]]] = 0.0
+        blocks = e_step(window_counts, np.vstack([theta_old, theta_new]), phi_old, weights=weights)
+        n_dz, n_wz = blocks.n_dz, blocks.n_wz
+        if new_word_ids.size:
+            n_dz[X_old.shape[0]:] += words_block.n_dz
+            n_wz[new_word_ids] += words_block.n_wz
+        clock.append(time.process_time())
+        theta, phi, history, _ = run_em(window_counts, normalise_rows(n_dz), normalise_columns(n_wz),
+                                        self.window_max_iter, self.window_tol)
+        clock.append(time.process_time())
 
         self.X_, self.p_z_d_, self.p_w_z_ = X_window, theta, phi
         self.doc_ids_ = np.concatenate([self.doc_ids_[n_removed:], ids])
@@ -190,7 +204,8 @@ class IncrementalPLSI(BufferedWindowModel):
                      word_iterations, len(history))
         return {"kind": "fold_in", "n_docs": X_batch.shape[0], "n_removed": n_removed,
                 "n_new_words": int(new_word_ids.size), "fold_in_iterations": len(fold_history),
-                "word_iterations": word_iterations, "em_history": history}
+                "word_iterations": word_iterations, "em_history": history,
+                "step_cpu_seconds": np.diff(clock).tolist()}
 
 
 def make_topic_model(config: TopicsConfig, run_seed: int = 0):
