@@ -341,10 +341,13 @@ class FrontEnd:
         reason = self._keyframe_reason(frame.index, landmark_ids, features, T_w_c)
         timing["tracking"] += time.process_time() - t5
         if reason is not None and self.sensor is not SensorKind.MONO:
-            full = self._depth(frame, features, timing)
-            # the full row search measures the new keypoints; the tracked ones keep a measurement either way
+            # the full row search measures only the keypoints that would become new landmarks
+            new = np.flatnonzero(landmark_ids < 0)
+            subset = Features(features.keypoints[new], features.octaves[new], features.scales[new],
+                              features.responses[new], features.descriptors[new])
+            full = self._depth(frame, subset, timing)
             have = np.isfinite(full.depth_m)
-            u_right[have], depth_m[have] = full.u_right[have], full.depth_m[have]
+            u_right[new[have]], depth_m[new[have]] = full.u_right[have], full.depth_m[have]
         points_c = back_project(features.keypoints, depth_m, self.K)
         unknown = ~np.isfinite(points_c[inlier_kps, 2])
         if unknown.any():
