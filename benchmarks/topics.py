@@ -1,17 +1,20 @@
 """IpLSI and place-discovery speed, and scikit-learn's online LDA as a peer.
 
-    python3 benchmarks/topics.py            # the full grid (K 10/25/50, 5,000/10,000 words)
-    python3 benchmarks/topics.py --quick    # K 10 and 50 at 5,000 words only
+    python3 benchmarks/topics.py            # the grid: K 10/20/30/50 x 5,000/10,000 words
+    python3 benchmarks/topics.py --quick    # K 10 and 50 at 5,000 words, 5 fold-ins
     python3 benchmarks/topics.py --synthetic [--stride 1] [--figure OUT.png]   # end to end only
 
-Part 1: the initial 500-document window and each 50-document fold-in (ms), and DBSCAN plus
-key-place selection per window (ms), on a planted stream (one core: BLAS threads pinned to 1).
+Part 1, the grid: a planted place stream (places of 40 frames, a 500-document window, 50-document
+fold-ins) with documents as long as the pipeline's bags: the synthetic world's frames give 1,500
+ORB features, i.e. 1,500 tokens over ~750 distinct words (--doc-length). Each row: IpLSI's
+initial window and fold-in CPU ms (one core, BLAS pinned to one thread), its window EM
+iterations, DBSCAN plus key-place selection ms, the ARI of the frames' classes against the
+planted visits; beside it scikit-learn's online LatentDirichletAllocation (partial_fit per batch,
+through topics.lda.SlidingWindowLDA) on the same stream and the same PlaceDiscovery: its CPU ms and ARI.
+Part 2: a planted route of 3 laps (ARI / NMI against visits and against places).
 Part 3 (--synthetic): end to end on the synthetic office world: slam front end -> OVV bags of
 words (vocabulary updates applied to the model by remap_words) -> IpLSI -> key-places, scored
 against the world's ground-truth area labels.
-Part 2: the same planted route through IpLSI and through LatentDirichletAllocation.partial_fit,
-each followed by the same PlaceDiscovery: time per 50-document batch and the ARI / NMI of the
-frames' classes against the planted visits and places.
 """
 
 from __future__ import annotations
@@ -26,45 +29,60 @@ import time
 
 import numpy as np
 from keyplaces.places import PlaceDiscovery, discover_over_stream
-from keyplaces.topics import IncrementalPLSI
-from keyplaces.topics.metrics import match_topics, topic_identity_stability
+from keyplaces.topics import IncrementalPLSI, TopicsConfig, make_topic_model
 from keyplaces.topics.planted import planted_place_stream
-from sklearn.decomposition import LatentDirichletAllocation
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
 WINDOW, FOLD_IN = 500, 50
+FRAMES_PER_PLACE = 40
 
 
-def speed(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, seed: int = 0) -> dict:
-    n_places = max(n_topics, 5)
-    stream = planted_place_stream(n_places=n_places, frames_per_place=40,
-                                  laps=int(np.ceil((WINDOW + FOLD_IN * n_fold_ins) / (40 * n_places))),
-                                  n_topics=n_topics, n_words=n_words, doc_length=doc_length, seed=seed)
-    X = stream.X[: WINDOW + FOLD_IN * n_fold_ins]
-    model = IncrementalPLSI(n_topics, window=WINDOW, fold_in=FOLD_IN, seed=seed)
-    discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=FOLD_IN)
-    fold_in_ms, places_ms, iterations, identity = [], [], [], []
-    t0 = time.perf_counter()
+def _visits(labels: np.ndarray) -> np.ndarray:
+    """(n,) index of the contiguous run of equal labels each frame belongs to."""
+    return np.concatenate([[0], np.cumsum(np.diff(labels) != 0)])
+
+
+def timed_stream(model, X: np.ndarray, eps: float) -> dict:
+    """Feed X to a sliding-window topic model 50 documents at a time, DBSCAN + selection after
+    each window; CPU ms of the initial window, of each fold-in and of each discovery update."""
+    discovery = PlaceDiscovery(eps=eps, min_pts=5, region_width=FOLD_IN)
+    fold_in_ms, places_ms = [], []
+    t0 = time.process_time()
     model.partial_fit(X[:WINDOW])
-    initial_ms = 1e3 * (time.perf_counter() - t0)
-    previous = model.p_w_z_.copy()
-    for start in range(WINDOW, X.shape[0], FOLD_IN):
-        t0 = time.perf_counter()
-        model.partial_fit(X[start:start + FOLD_IN])
-        fold_in_ms.append(1e3 * (time.perf_counter() - t0))
-        iterations.append(len(model.updates_[-1]["em_history"]))
-        identity.append(topic_identity_stability(previous, model.p_w_z_)[0])
-        previous = model.p_w_z_.copy()
-        t0 = time.perf_counter()
+    initial_ms = 1e3 * (time.process_time() - t0)
+    for start in range(WINDOW, X.shape[0] + 1, FOLD_IN):
+        if start > WINDOW:
+            t0 = time.process_time()
+            model.partial_fit(X[start - FOLD_IN:start])
+            fold_in_ms.append(1e3 * (time.process_time() - t0))
+        t0 = time.process_time()
         discovery.update(model.p_z_d_, model.doc_ids_, model.window_start_, counts=model.X_)
-        places_ms.append(1e3 * (time.perf_counter() - t0))
-    cosine = match_topics(stream.p_w_z, model.p_w_z_)[1].mean()
-    return {"K": n_topics, "words": n_words, "nnz": model.X_.nnz, "initial_ms": initial_ms,
-            "initial_iter": len(model.updates_[0]["em_history"]),
-            "fold_in_ms_median": float(np.median(fold_in_ms)), "fold_in_ms_max": float(np.max(fold_in_ms)),
-            "window_iter_median": float(np.median(iterations)),
-            "places_ms_median": float(np.median(places_ms)), "places_ms_max": float(np.max(places_ms)),
-            "topic_identity": float(np.mean(identity)), "topic_cosine": float(cosine)}
+        places_ms.append(1e3 * (time.process_time() - t0))
+    discovery.finish()
+    return {"model": model, "discovery": discovery, "initial_ms": initial_ms, "fold_in_ms": np.array(fold_in_ms),
+            "places_ms": np.array(places_ms)}
+
+
+def grid_row(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, eps: float, seed: int = 0) -> dict:
+    n_docs = WINDOW + FOLD_IN * n_fold_ins
+    n_places = max(n_topics, 5)
+    stream = planted_place_stream(n_places=n_places, frames_per_place=FRAMES_PER_PLACE,
+                                  laps=int(np.ceil(n_docs / (FRAMES_PER_PLACE * n_places))),
+                                  n_topics=n_topics, n_words=n_words, doc_length=doc_length, seed=seed)
+    X, visits = stream.X[:n_docs], _visits(stream.place_labels[:n_docs])
+    row = {"K": n_topics, "words": n_words, "nnz/doc": X.nnz / n_docs}
+    ours = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics), seed), X, eps)
+    peer = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, model="lda"), seed), X, eps)
+    fold_ins = ours["model"].updates_[1:]
+    row.update({"init_ms": ours["initial_ms"], "init_iter": len(ours["model"].updates_[0]["em_history"]),
+                "fold_med_ms": float(np.median(ours["fold_in_ms"])), "fold_max_ms": float(np.max(ours["fold_in_ms"])),
+                "win_iter_med": float(np.median([len(u["em_history"]) for u in fold_ins])),
+                "places_med_ms": float(np.median(ours["places_ms"])), "places_max_ms": float(np.max(ours["places_ms"])),
+                "ARI": adjusted_rand_score(visits, ours["discovery"].frame_labels()),
+                "lda_init_ms": peer["initial_ms"], "lda_fold_med_ms": float(np.median(peer["fold_in_ms"])),
+                "lda_fold_max_ms": float(np.max(peer["fold_in_ms"])),
+                "lda_ARI": adjusted_rand_score(visits, peer["discovery"].frame_labels())})
+    return row
 
 
 def route(seed: int = 7):
@@ -88,43 +106,17 @@ def scores(discovery, stream, visits) -> dict:
 
 
 def peer_comparison(n_topics: int = 6, seed: int = 7) -> list[dict]:
+    """The route through IpLSI and through online LDA, each followed by the same PlaceDiscovery."""
     stream, visits = route(seed)
     rows = []
-
-    model = IncrementalPLSI(n_topics, window=WINDOW, fold_in=FOLD_IN, seed=0)
-    discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=FOLD_IN)
-    t0 = time.perf_counter()
-    discover_over_stream(stream.X, model, discovery)
-    seconds = time.perf_counter() - t0
-    rows.append({"model": "IpLSI (ours)", "ms_per_batch": 1e3 * seconds / len(model.updates_),
-                 **scores(discovery, stream, visits)})
-
-    # Online LDA as the peer: partial_fit per 50-document batch, p(z|d) of the same sliding
-    # window from transform(), then the same discovery.
-    lda = LatentDirichletAllocation(n_components=n_topics, learning_method="online",
-                                    total_samples=stream.X.shape[0], random_state=0)
-    discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=FOLD_IN)
-    fit_seconds = 0.0
-    n_batches = 0
-    n_docs = stream.X.shape[0]
-    window_ends = list(range(WINDOW, n_docs, FOLD_IN)) + [n_docs]
-    t0 = time.perf_counter()
-    lda.partial_fit(stream.X[:WINDOW])
-    fit_seconds += time.perf_counter() - t0
-    for end in window_ends:
-        if end > WINDOW:
-            t0 = time.perf_counter()
-            lda.partial_fit(stream.X[max(end - FOLD_IN, WINDOW):end])
-            fit_seconds += time.perf_counter() - t0
-        n_batches += 1
-        start = max(0, end - WINDOW)
-        t0 = time.perf_counter()
-        p_z_d = lda.transform(stream.X[start:end])
-        fit_seconds += time.perf_counter() - t0
-        discovery.update(p_z_d, np.arange(start, end), start, counts=stream.X[start:end])
-    discovery.finish()
-    rows.append({"model": "sklearn online LDA", "ms_per_batch": 1e3 * fit_seconds / n_batches,
-                 **scores(discovery, stream, visits)})
+    for name, model in (("IpLSI (ours)", make_topic_model(TopicsConfig(n_topics=n_topics), 0)),
+                        ("sklearn online LDA", make_topic_model(TopicsConfig(n_topics=n_topics, model="lda"), 0))):
+        discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=FOLD_IN)
+        t0 = time.process_time()
+        discover_over_stream(stream.X, model, discovery)
+        seconds = time.process_time() - t0
+        rows.append({"model": name, "cpu_ms_per_batch": 1e3 * seconds / len(model.updates_),
+                     **scores(discovery, stream, visits)})
     return rows
 
 
@@ -217,8 +209,9 @@ def synthetic_end_to_end(stride: int, n_topics: int, eps: float, figure: str | N
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--doc-length", type=int, default=200, help="words (tokens) per document")
-    parser.add_argument("--fold-ins", type=int, default=10)
+    parser.add_argument("--doc-length", type=int, default=1500,
+                        help="tokens per document (the synthetic world's bags: 1,500 features per frame)")
+    parser.add_argument("--fold-ins", type=int, default=None, help="fold-ins per grid row (default 10, quick 5)")
     parser.add_argument("--synthetic", action="store_true", help="only the end-to-end synthetic run")
     parser.add_argument("--stride", type=int, default=1)
     parser.add_argument("--topics", type=int, default=10)
@@ -228,21 +221,27 @@ def main() -> None:
     if args.synthetic:
         synthetic_end_to_end(args.stride, args.topics, args.eps, args.figure)
         return
-    grid = [(10, 5000), (50, 5000)] if args.quick else [(10, 5000), (25, 5000), (50, 5000),
-                                                        (10, 10000), (25, 10000), (50, 10000)]
-    print(f"IpLSI: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, one BLAS thread")
-    header = ("K", "words", "nnz", "initial_ms", "initial_iter", "fold_in_ms_median", "fold_in_ms_max",
-              "window_iter_median", "places_ms_median", "places_ms_max", "topic_identity", "topic_cosine")
-    print(" ".join(f"{h:>18}" for h in header))
-    for n_topics, n_words in grid:
-        row = speed(n_topics, n_words, args.doc_length, args.fold_ins)
-        print(" ".join(f"{row[h]:>18.3f}" if isinstance(row[h], float) else f"{row[h]:>18}" for h in header))
-    print("\nPeer on a planted route (3 laps x 6 places of 40-160 frames, 1,942 frames, K = 6):")
+    topics, words = ((10, 50), (5000,)) if args.quick else ((10, 20, 30, 50), (5000, 10000))
+    n_fold_ins = args.fold_ins or (5 if args.quick else 10)
+    config = TopicsConfig()
+    print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
+          f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
+          f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
+          f"{config.fold_in_max_iter}; DBSCAN Eps {args.eps}, MinPts 5")
+    header = ("K", "words", "nnz/doc", "init_ms", "init_iter", "fold_med_ms", "fold_max_ms", "win_iter_med",
+              "places_med_ms", "places_max_ms", "ARI", "lda_init_ms", "lda_fold_med_ms", "lda_fold_max_ms", "lda_ARI")
+    print(" ".join(f"{h:>15}" for h in header), flush=True)
+    for n_words in words:
+        for n_topics in topics:
+            row = grid_row(n_topics, n_words, args.doc_length, n_fold_ins, args.eps)
+            print(" ".join(f"{row[h]:>15.2f}" if isinstance(row[h], float) else f"{row[h]:>15}" for h in header),
+                  flush=True)
+    print("\nPeer on a planted route (3 laps x 6 places of 40-160 frames, 1,942 frames, 120 tokens, K = 6):")
     rows = peer_comparison()
     header = list(rows[0])
-    print(" ".join(f"{h:>20}" for h in header))
+    print(" ".join(f"{h:>18}" for h in header))
     for row in rows:
-        print(" ".join(f"{row[h]:>20.3f}" if isinstance(row[h], float) else f"{row[h]:>20}" for h in header))
+        print(" ".join(f"{row[h]:>18.3f}" if isinstance(row[h], float) else f"{row[h]:>18}" for h in header))
 
 
 if __name__ == "__main__":

@@ -27,9 +27,10 @@ class TopicsConfig(StrictModel):
         None, ge=1, description="documents of the initial batch pLSI; None = the window size")
     init_max_iter: int = Field(200, ge=1, description="EM iterations of the initial batch pLSI")
     init_tol: float = Field(1e-6, gt=0, description="relative log-likelihood change ending the initial EM")
-    fold_in_max_iter: int = Field(15, ge=1, description="EM iterations of steps 2 and 3 (new documents, new words)")
+    fold_in_max_iter: int = Field(10, ge=1, description="EM iterations of steps 2 and 3 (new documents, new words)")
     fold_in_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending steps 2 and 3")
-    window_max_iter: int = Field(15, ge=1, description="EM iterations on the window in step 4 (the paper: 5-15)")
+    window_max_iter: int = Field(5, ge=1, description="EM iterations on the window in step 4 (the paper: 5-15; "
+                                 "warm-started, K <= 10 converges in 2-5, larger K keeps creeping)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 

@@ -60,7 +60,7 @@ class IncrementalPLSI(BufferedWindowModel):
 
     def __init__(self, n_topics: int = 10, window: int = 500, fold_in: int = 50,
                  initial_size: int | None = None, init_max_iter: int = 200, init_tol: float = 1e-6,
-                 fold_in_max_iter: int = 15, fold_in_tol: float = 1e-4, window_max_iter: int = 15,
+                 fold_in_max_iter: int = 10, fold_in_tol: float = 1e-4, window_max_iter: int = 5,
                  window_tol: float = 1e-4, seed: int = 0):
         self.n_topics = n_topics
         self.window = window
