@@ -308,3 +308,40 @@ def test_match_rate_follows_the_environment_with_orb_bits():
     assert vocab.match_rate_history[-3] < 0.9
     assert updates[0] is not None and vocab.version == 2
     assert vocab.match_rate_history[-1] > 0.9
+
+
+def _first_visit_overlap(gamma_transitions: bool):
+    """Frames of a new area indexed before its tracks are learned, then one update: the share of each
+    frame's Γ-mapped bag that agrees with re-quantising its features (new-area frames, old-area frames)."""
+    rng = np.random.default_rng(29)
+    centres = rng.normal(0, 12, (30, DIM)).astype(np.float32)
+    first, _ = gaussian_tracks(rng, centres[:20], 800)
+    config = VocabularyConfig(auto_update=False, gamma_transitions=gamma_transitions)
+    vocab = build_vocabulary(config, "sift", seed=0).add_tracks(first)
+    new_area, _ = gaussian_tracks(rng, centres[20:], 400, first_id=10_000)
+    old_area, _ = gaussian_tracks(rng, centres[:20], 400, first_id=20_000)
+    # Observation k of every track is seen in frame k (tracks are 3-9 long).
+    frames = [np.stack([t.descriptors[k] for t in area if len(t.descriptors) > k])
+              for area in (new_area, old_area) for k in range(3)]
+    bags = [vocab.index_frame(f)[0] for f in frames]
+    update = vocab.add_tracks(new_area).update()
+    overlaps = []
+    for bag, features in zip(bags, frames):
+        mapped = map_bag(bag, update).toarray().ravel()
+        requantised = counts_vector(vocab.quantize(features), vocab.n_words).toarray().ravel()
+        overlaps.append(np.minimum(mapped, requantised).sum() / requantised.sum())
+    np.testing.assert_allclose(np.asarray(update.gamma.sum(axis=0)).ravel(), 1.0)
+    return np.mean(overlaps[:3]), np.mean(overlaps[3:])
+
+
+def test_gamma_moves_first_visit_mass_to_the_words_learned_from_it():
+    """A frame indexed before its landmarks had leaves put their features in the nearest old words; Γ
+    carries the share that re-quantising moves to the new words (merges alone carry none of it)."""
+    merges_new, merges_old = _first_visit_overlap(gamma_transitions=False)
+    moved_new, moved_old = _first_visit_overlap(gamma_transitions=True)
+    assert merges_new < 0.05 and merges_old > 0.99
+    assert moved_new > 0.9
+    # The cost: Γ is one matrix for every bag, so the old area's frames, which share the old words the
+    # new features fell into, lose part of their mass with them (here half the frames are new-area).
+    assert moved_old > 0.45
+    assert (moved_new + moved_old) / 2 > (merges_new + merges_old) / 2 + 0.2

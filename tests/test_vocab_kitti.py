@@ -14,6 +14,8 @@ from keyplaces.vocab.bow import (
 )
 
 FRAMES = 30
+# Every track of the clip is kept until the first update (the default keeps the 3,000 most recent).
+CONFIG = VocabularyConfig(max_pending_tracks=20_000)
 
 
 @pytest.fixture(scope="module")
@@ -33,13 +35,13 @@ def kitti_run():
         frames.append(odometry.descriptors)
     tracks.extend(front.finish())
     long_enough = [t for t in tracks if len(t.descriptors) >= 2]
-    vocab = build_vocabulary(VocabularyConfig(), "orb", seed=0).add_tracks(long_enough)
+    vocab = build_vocabulary(CONFIG, "orb", seed=0).add_tracks(long_enough)
     return long_enough, frames, vocab
 
 
 def test_words_grow_with_the_tracks_and_do_not_collapse(kitti_run):
     tracks, _, whole = kitti_run
-    quarter = build_vocabulary(VocabularyConfig(), "orb", seed=0).add_tracks(tracks[: len(tracks) // 4])
+    quarter = build_vocabulary(CONFIG, "orb", seed=0).add_tracks(tracks[: len(tracks) // 4])
     assert whole.n_leaves == len(tracks)
     assert whole.n_words >= 0.10 * whole.n_leaves
     assert quarter.n_words >= 0.10 * quarter.n_leaves

@@ -59,3 +59,6 @@ class VocabularyConfig(StrictModel):
     prune_max_observations: int = Field(4, ge=0, description="only words of at most this many descriptors are pruned")
     auto_update: bool = Field(True, description="index_frame updates the vocabulary itself when triggered")
     max_pca_samples: int = Field(20000, ge=100, description="leaf means sampled to fit the projection")
+    gamma_transitions: bool = Field(
+        True, description="Γ also moves the share of an old word's mass that re-quantising the update's own "
+                          "observations moves to the new leaves' words (False: the merge map alone)")

@@ -33,6 +33,7 @@ from keyplaces.vocab.projection import Projection
 logger = logging.getLogger(__name__)
 
 PENDING_DTYPE = {"orb": np.uint8, "sift": np.float32}
+_SHARE_STEPS = 256.0
 
 
 def projected_scatter(projection: Projection, tracks: list[np.ndarray]) -> np.ndarray:
@@ -76,6 +77,7 @@ class OnlineVocabulary:
         prune_max_observations: int,
         auto_update: bool,
         max_pca_samples: int,
+        gamma_transitions: bool = True,
     ):
         self.descriptor_kind = check_kind(descriptor_kind)
         self.seed = seed
@@ -96,6 +98,7 @@ class OnlineVocabulary:
         self.prune_max_observations = prune_max_observations
         self.auto_update = auto_update
         self.max_pca_samples = max_pca_samples
+        self.gamma_transitions = gamma_transitions
 
         dim = VECTOR_DIMS[descriptor_kind]
         self.dim = dim
@@ -110,6 +113,7 @@ class OnlineVocabulary:
         self.projection_: Projection | None = None
         self.index_: ForestIndex | None = None
         self.pending_: list[np.ndarray] = []
+        self.word_hits_ = np.zeros(0, np.int64)
         self.last_update_: VocabularyUpdate | None = None
         self.update_pending_ = False
         self.frames_since_update_ = 0
@@ -122,7 +126,7 @@ class OnlineVocabulary:
             "seed projection_dims merge_neighbours root_visit_ratio max_visited_words match_sigma match_dims "
             "min_std match_rate_threshold match_window_frames min_frames_between_updates min_tracks_per_update "
             "max_pending_tracks "
-            "min_track_length prune_idle_updates prune_max_observations auto_update max_pca_samples"
+            "min_track_length prune_idle_updates prune_max_observations auto_update max_pca_samples gamma_transitions"
         ).split()
         return {"descriptor_kind": self.descriptor_kind, **{name: getattr(self, name) for name in names}}
 
@@ -152,7 +156,7 @@ class OnlineVocabulary:
         """Bytes of every array the vocabulary holds (leaves, words, search index, gathered tracks)."""
         total = self.leaves_.nbytes() + self.words_.nbytes()
         total += self.leaf_word_.nbytes + self.leaf_born_.nbytes + self.leaf_last_hit_.nbytes
-        total += self.leaf_projected_m2_.nbytes
+        total += self.leaf_projected_m2_.nbytes + self.word_hits_.nbytes
         total += self.criterion_.centroid_.nbytes + sum(p.nbytes for p in self.pending_)
         if self.index_ is not None:
             total += self.index_.nbytes()
@@ -182,6 +186,8 @@ class OnlineVocabulary:
         if self.version_ == 0 and len(self.pending_) < 2:
             return None
         gathered = [descriptor_vectors(p, self.descriptor_kind) for p in self.pending_]
+        observations = np.concatenate(gathered) if gathered else np.zeros((0, self.dim), np.float32)
+        old_index, old_hits = self.index_, self.word_hits_
         new = ClusterStats.from_groups(gathered) if gathered else ClusterStats.empty(self.dim)
         if self.projection_ is None:
             self.projection_ = Projection.fit(new.mean, self.projection_dims, self.max_pca_samples, self.seed)
@@ -221,10 +227,11 @@ class OnlineVocabulary:
         old_projected_m2 = self.leaf_projected_m2_[keep_leaf] if n_old else np.zeros((0, self.projection_.dims))
         self.leaf_projected_m2_ = np.concatenate([old_projected_m2, new_projected_m2])
         self.words_ = merged.take(roots)
-        gamma = sp.csr_matrix(
-            (np.ones(len(kept)), (new_id[np.arange(len(kept))], kept)), shape=(self.n_words, n_old)
-        )
+        merged_into = np.full(n_old, -1, np.int64)
+        merged_into[kept] = new_id[np.arange(len(kept))]
         self._build_index()
+        gamma = self._gamma(merged_into, old_index, old_hits, observations)
+        self.word_hits_ = np.zeros(self.n_words, np.int64)
         self.last_update_ = VocabularyUpdate(self.version_, gamma, n_old, self.n_words)
         self.frames_since_update_ = 0
         self.update_pending_ = False
@@ -234,6 +241,45 @@ class OnlineVocabulary:
             self.version_, len(new), int(pruned.sum()), n_old, self.n_words, self.criterion_.q,
         )
         return self.last_update_
+
+    def _gamma(self, merged_into: np.ndarray, old_index: ForestIndex | None, old_hits: np.ndarray,
+               observations: np.ndarray) -> sp.csr_matrix:
+        """^pΓ_{p-1} (n_words, n_old) CSR: old word i goes to merged_into[i] (-1: pruned, an empty column),
+        less the share of its mass that moves to the words of the new leaves.
+
+        Why a share moves: the frames indexed since the last update saw the landmarks whose tracks
+        this update learns, before those landmarks had leaves, so their features went to the nearest
+        old words; re-quantised now, they would go to the new words. The gathered observations
+        (`observations` (M, D) float32, the very descriptors of those features) are quantised with
+        the old index and with the new one: of old word i's mass, the share
+        count(i -> j) / max(hits_i, count(i -> *)) goes to new word j, where hits_i counts the
+        features index_frame put into i since the last update (the mass the frames since then hold
+        in i; at most min(hits_i, count(i -> *)) of it were observations of this update; nothing
+        moves from a word no frame used). Merges alone keep a bag's mass where it was; this moves,
+        in expectation over the frames since the last update, what re-quantising them would move.
+        Older bags are moved by the same share (Γ is one matrix for all bags).
+        With gamma_transitions off, Γ is the merge map alone.
+        """
+        n_old = len(merged_into)
+        kept = np.flatnonzero(merged_into >= 0)
+        rows, cols, values = merged_into[kept], kept, np.ones(len(kept))
+        if self.gamma_transitions and old_index is not None and len(observations) and len(kept):
+            _, old_words, _ = old_index.query(observations)
+            _, new_words, _ = self.index_.query(observations)
+            seen = np.bincount(old_words, minlength=n_old).astype(np.float64)
+            hits = old_hits.astype(np.float64) if len(old_hits) == n_old else np.zeros(n_old)
+            # Of word i's hits, at most min(hits_i, seen_i) were observations of this update.
+            held = np.divide(np.minimum(hits, seen), hits * seen, out=np.zeros(n_old), where=hits * seen > 0)
+            moves = (merged_into[old_words] >= 0) & (new_words != merged_into[old_words])
+            pairs, counts = np.unique(np.stack([new_words[moves], old_words[moves]]), axis=1, return_counts=True)
+            # Shares are rounded down to multiples of 1/256: sums of such values are exact in float64 in any
+            # order, so bags mapped and added up in a different grouping (a resumed run) stay bit-identical.
+            share = np.floor(counts * held[pairs[1]] * _SHARE_STEPS) / _SHARE_STEPS  # floor: columns stay <= 1
+            pairs, share = pairs[:, share > 0], share[share > 0]
+            moved = np.bincount(pairs[1], weights=share, minlength=n_old)
+            values = 1.0 - moved[kept]
+            rows, cols, values = np.r_[rows, pairs[0]], np.r_[cols, pairs[1]], np.r_[values, share]
+        return sp.csr_matrix((values, (rows, cols)), shape=(self.n_words, n_old))
 
     def _words_to_prune(self) -> np.ndarray:
         """(n_words,) bool: words of few descriptors none of whose leaves was hit for prune_idle_updates."""
@@ -299,6 +345,7 @@ class OnlineVocabulary:
             return sp.csr_matrix((1, 0)), None
         leaves, words, matched = self.index_.query(vectors)
         self.leaf_last_hit_[leaves] = self.version_
+        self.word_hits_ += np.bincount(words, minlength=self.n_words)
         bow = counts_vector(words, self.n_words)
         self._window.append((int(matched.sum()), len(matched)))
         n_seen = sum(t for _, t in self._window)

@@ -63,6 +63,7 @@ def save_vocabulary(vocabulary, path: str | Path) -> Path:
         "centroid": criterion.centroid_,
         "pending": pending, "pending_lengths": pending_lengths,
         "match_rate_history": v.match_rate_history,
+        "word_hits": v.word_hits_,
     }
     if v.projection_ is not None:
         arrays["projection_mean"] = v.projection_.mean
@@ -129,6 +130,7 @@ def load_vocabulary(path: str | Path):
         lengths = arrays["pending_lengths"]
         v.pending_ = list(np.split(arrays["pending"], np.cumsum(lengths)[:-1])) if len(lengths) else []
         v.match_rate_history_ = arrays["match_rate_history"].tolist()
+        v.word_hits_ = arrays["word_hits"].astype(np.int64) if "word_hits" in arrays else np.zeros(v.n_words, np.int64)
         for pair in header["window"]:
             v._window.append(tuple(pair))
         if header["has_projection"]:
