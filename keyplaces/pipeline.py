@@ -230,8 +230,14 @@ def evaluate_against_ground_truth(seq: Sequence, system: MappingSystem, odometry
     out: dict = {}
     alignment = "sim3" if seq.calibration.sensor.value == "mono" else "se3"
     if seq.gt_poses is not None:
-        for name, poses in (("odometry", odometry), ("optimised", optimised)):
-            both = np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(seq.gt_poses).all(axis=(1, 2))
+        every_frame = np.ones(len(seq), dtype=bool)
+        at_keyplaces = np.zeros(len(seq), dtype=bool)
+        at_keyplaces[[r.keyplace.representative_id for r in system.keyplaces_ if r.node_id is not None]] = True
+        # ate_keyplaces_m: the optimised poses of the key-places' representative frames alone (the
+        # sparse map's nodes), aligned on those frames
+        for name, poses, frames in (("odometry", odometry, every_frame), ("optimised", optimised, every_frame),
+                                    ("keyplaces", optimised, at_keyplaces)):
+            both = frames & np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(seq.gt_poses).all(axis=(1, 2))
             try:
                 out[f"ate_{name}_m"] = absolute_trajectory_error(poses[both], seq.gt_poses[both], alignment).stats.rmse
             except EvaluationError as exc:
@@ -261,14 +267,14 @@ def keyplace_loop_recall(system: MappingSystem, gt_poses: np.ndarray) -> dict:
     cameras within the evaluation's revisit distance and angle, at least its frame gap apart) for
     which a true loop was accepted."""
     config = EvaluationConfig()
-    frames = [r.keyplace.representative_id for r in system.keyplaces_ if r.node_id is not None]
+    frames = {r.keyplace.id: r.keyplace.representative_id for r in system.keyplaces_ if r.node_id is not None}
     revisits = revisit_ground_truth(gt_poses, config.revisit_max_distance_m, config.revisit_max_angle_deg,
                                     config.revisit_min_gap_frames)
-    revisiting = [q for q in frames if any(revisits.is_revisit([q], [c])[0] for c in frames if c < q)]
-    closed = {c.query_frame for c in system.loops if c.accepted
+    revisiting = [k for k, q in frames.items() if any(revisits.is_revisit([q], [c])[0] for c in frames.values() if c < q)]
+    closed = {c.query_keyplace for c in system.loops if c.accepted
               and all(v < limit for v, limit in zip(loop_error(c, gt_poses),
                                                      (LOOP_TRUE_TRANSLATION_M, LOOP_TRUE_ROTATION_DEG)))}
-    found = [q for q in revisiting if q in closed]
+    found = [k for k in revisiting if k in closed]
     return {"revisiting_key_places": len(revisiting), "closed": len(found),
             "recall": len(found) / len(revisiting) if revisiting else None,
             "revisit_max_distance_m": config.revisit_max_distance_m,

@@ -4,7 +4,8 @@
 
 1. the front end tracks the frame (odometry, ended feature tracks, the frame's descriptors);
 2. the vocabulary takes the ended tracks and indexes the frame into a bag of words; when that
-   triggers a vocabulary update, Γ is carried into the topic model and the key-place map;
+   triggers a vocabulary update, Γ is carried into the topic model and the key-place map
+   re-indexes its stored keyframes;
 3. the bag is a document for IpLSI; when a fold-in completes, DBSCAN over the window's p(z|d)
    may select key-places;
 4. keyframes enter the pose graph once they leave the bundle-adjustment window (their relative
@@ -160,7 +161,7 @@ class MappingSystem:
         with self.timer.stage("topics"):
             self.topic_model.remap_words(update)
         with self.timer.stage("loopclosure"):
-            self.loop_closer.map.remap(update)
+            self.loop_closer.map.requantise(self.vocabulary.bag_of_words)
         self.vocabulary_updates_.append({"version": update.version, "words_before": update.n_words_old,
                                          "words_after": update.n_words_new})
 
@@ -243,8 +244,9 @@ class MappingSystem:
                     record.note = str(exc)
                     return
         record.node_id = kf_id
-        bag = keyplace.bag_of_words if keyplace.bag_of_words is not None else sp.csr_matrix((1, 0))
-        entry = KeyPlaceEntry(keyplace.id, kf_id, keyplace.representative_id, self._keyframe_data[kf_id], bag)
+        keyframe = self._keyframe_data[kf_id]
+        bag = sp.csr_matrix(self.vocabulary.bag_of_words(keyframe.descriptors), dtype=np.float64)
+        entry = KeyPlaceEntry(keyplace.id, kf_id, keyplace.representative_id, keyframe, bag)
         self.graph.update()
         self.loop_closer.close(entry, self.graph)
 

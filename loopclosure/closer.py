@@ -11,6 +11,7 @@ or not, is recorded for `loops.json`.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -19,8 +20,7 @@ import scipy.sparse as sp
 from keyplaces.loopclosure.config import LoopClosureConfig, get_verifier
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph
 from keyplaces.loopclosure.verification import KeyframeData, LoopVerifier
-from keyplaces.types import Calibration, VocabularyUpdate
-from keyplaces.vocab.bow import map_bag
+from keyplaces.types import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -31,8 +31,8 @@ class KeyPlaceEntry:
 
     node_id: its pose-graph node (the representative keyframe's id). frame_id: the representative
     frame. keyframe: the representative keyframe's features and 3D points. bag: (1, n_words)
-    float64 CSR word counts aggregated over the key-place's member frames, in the vocabulary's
-    current version (remapped by `KeyPlaceMap.remap` at every vocabulary update).
+    float64 CSR word counts of the representative keyframe's descriptors in the vocabulary's
+    current version (`KeyPlaceMap.requantise` re-indexes them at every vocabulary update).
     """
 
     keyplace_id: int
@@ -40,6 +40,11 @@ class KeyPlaceEntry:
     frame_id: int
     keyframe: KeyframeData
     bag: sp.csr_matrix
+
+    @property
+    def keyframe_frame(self) -> int:
+        """The frame of the representative keyframe (the representative frame when unknown)."""
+        return self.keyframe.frame_id if self.keyframe.frame_id >= 0 else self.frame_id
 
     @property
     def nbytes(self) -> int:
@@ -50,8 +55,9 @@ class KeyPlaceEntry:
 class LoopCandidate:
     """One retrieved candidate and what became of it (a row of loops.json).
 
-    T_candidate_query: (4, 4) the verified pose of the query keyframe in the candidate's frame,
-    None when the geometric check found none.
+    query_frame, candidate_frame: the frames of the two key-places' representative keyframes, the
+    views that were matched. T_candidate_query: (4, 4) the verified pose of the query keyframe in
+    the candidate keyframe's frame, None when the geometric check found none.
     """
 
     query_keyplace: int
@@ -85,10 +91,15 @@ class KeyPlaceMap:
     def add(self, entry: KeyPlaceEntry) -> None:
         self.entries.append(entry)
 
-    def remap(self, update: VocabularyUpdate) -> None:
-        """Carry every stored bag into the new vocabulary version through Γ."""
+    def requantise(self, bag_of_words: Callable[[np.ndarray], sp.csr_matrix]) -> None:
+        """Re-index every entry's representative descriptors with the current vocabulary.
+
+        Exact where carrying the old bags through Γ is not: a bag indexed by an early, coarse
+        vocabulary keeps only the coarse words' successors, so it would never resemble a bag of
+        the same place indexed by the grown vocabulary.
+        """
         for entry in self.entries:
-            entry.bag = map_bag(_with_width(entry.bag, update.n_words_old), update)
+            entry.bag = sp.csr_matrix(bag_of_words(entry.keyframe.descriptors), dtype=np.float64)
 
     def similarities(self, bag: sp.csr_matrix, upto: int | None = None) -> np.ndarray:
         """(n,) cosine similarity of tf-idf vectors of `bag` against the first `upto` entries.
@@ -164,8 +175,8 @@ class LoopCloser:
             if scores[i] < self.similarity_threshold:
                 break
             other = self.map.entries[int(i)]
-            candidate = LoopCandidate(entry.keyplace_id, other.keyplace_id, entry.frame_id, other.frame_id,
-                                      float(scores[i]))
+            candidate = LoopCandidate(entry.keyplace_id, other.keyplace_id, entry.keyframe_frame,
+                                      other.keyframe_frame, float(scores[i]))
             results.append(candidate)
             if other.node_id not in pose_graph or entry.node_id not in pose_graph:
                 candidate.reason = "not a pose-graph node"

@@ -140,19 +140,20 @@ def test_a_look_alike_place_is_rejected_by_the_graph():
     assert np.linalg.norm(offset) > 20
 
 
-def test_stored_bags_follow_vocabulary_updates():
-    from keyplaces.types import VocabularyUpdate
-
+def test_stored_bags_are_requantised_by_the_new_vocabulary():
     lc = closer()
     world = PlantedWorld()
     data, bag = world.view(pose(0, 0, 0), 0)
     lc.map.add(KeyPlaceEntry(0, 0, 0, data, bag))
-    # Merge word 1 into word 0, keep the rest.
-    rows = np.arange(N_WORDS) - (np.arange(N_WORDS) >= 1)
-    gamma = sp.csr_matrix((np.ones(N_WORDS), (rows, np.arange(N_WORDS))), shape=(N_WORDS - 1, N_WORDS))
-    lc.map.remap(VocabularyUpdate(1, gamma, N_WORDS, N_WORDS - 1))
-    remapped = lc.map.entries[0].bag.toarray().ravel()
-    original = bag.toarray().ravel()
-    assert remapped.shape == (N_WORDS - 1,)
-    assert remapped[0] == original[0] + original[1] and np.array_equal(remapped[1:], original[2:])
-    assert lc.map.similarities(sp.csr_matrix(remapped[None, :]))[0] > 0.999
+    n_new_words = 7
+
+    def new_vocabulary(descriptors):  # a different quantiser: the first descriptor byte mod 7
+        words = descriptors[:, 0].astype(np.int64) % n_new_words
+        return sp.csr_matrix(np.bincount(words, minlength=n_new_words)[None, :].astype(np.float64))
+
+    lc.map.requantise(new_vocabulary)
+    stored = lc.map.entries[0].bag
+    assert stored.shape == (1, n_new_words)
+    np.testing.assert_array_equal(stored.toarray(), new_vocabulary(data.descriptors).toarray())
+    assert stored.sum() == len(data.descriptors)
+    assert lc.map.similarities(new_vocabulary(data.descriptors))[0] > 0.999

@@ -100,12 +100,17 @@ def run_summary_table(summary: dict) -> Table:
     loops = summary.get("loops") or {}
     table.add_row("loops accepted / rejected", f"{_fmt(loops.get('accepted'))} / {_fmt(loops.get('rejected'))}")
     truth = summary.get("ground_truth") or {}
-    for name in ("odometry", "optimised"):
+    for name, label in (("odometry", "ATE odometry"), ("optimised", "ATE optimised"),
+                        ("keyplaces", "ATE at key-places")):
         if f"ate_{name}_m" in truth:
             value = truth[f"ate_{name}_m"]
-            table.add_row(f"ATE {name}", "-" if value is None else f"{value:.3f} m")
+            table.add_row(label, "-" if value is None else f"{value:.3f} m")
     if truth.get("loop_precision") is not None:
         table.add_row("loop precision", _percent(truth["loop_precision"]))
+    recall = truth.get("loop_recall") or {}
+    if recall.get("recall") is not None:
+        table.add_row("loop recall (revisiting key-places)",
+                      f"{_percent(recall['recall'])} ({recall['closed']} / {recall['revisiting_key_places']})")
     if truth.get("segmentation"):
         table.add_row("segmentation ARI / NMI", f"{truth['segmentation']['ari']:.3f} / {truth['segmentation']['nmi']:.3f}")
     for stage, stats in (summary.get("time_per_stage") or {}).items():
