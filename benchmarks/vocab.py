@@ -8,7 +8,8 @@ OpenMP and BLAS). Prints: indexing time per frame (wall and CPU, median and p90,
 frame), every update (frame, new tracks, words, seconds), words / leaves / memory / match rate
 over time, and on the synthetic world the place recognition (revisit: camera within 2 m and 30
 degrees of a frame at least 100 frames earlier; keyplaces.evaluation) of OVV against a static
-k-means vocabulary of the same size trained on another synthetic world (seed 1).
+k-means vocabulary of the same size trained on another synthetic world (seed 1) and on the real clips
+(KITTI 00, 06, EuRoC), and OVV with the merge-only Γ and with every frame re-quantised by its final words.
 """
 
 from __future__ import annotations
@@ -38,9 +39,15 @@ KITTI_06 = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "
 
 
 def run_ovv(sequence, seed: int = 0) -> dict:
-    """Front end + OVV over a sequence; per-frame records and every bag mapped to the final version."""
+    """Front end + OVV over a sequence; per-frame records and every bag mapped to the final version.
+
+    A second OVV with the merge-only Γ (gamma_transitions=False) indexes the same frames: its
+    vocabulary evolves identically (Γ changes no word), only the old bags are mapped differently.
+    """
     front = build_front_end(FrontEndConfig(), sequence.calibration, seed)
-    vocab = build_vocabulary(VocabularyConfig(), "orb", seed)
+    vocab = build_vocabulary(VocabularyConfig(gamma_transitions=True), "orb", seed)
+    merges_only = build_vocabulary(VocabularyConfig(gamma_transitions=False), "orb", seed)
+    merge_updates, merge_bags = {}, []
     updates, bags, descriptors, update_log = {}, [], [], []
     index_ms, index_cpu_ms, n_features, words, leaves, memory, poses = [], [], [], [], [], [], []
     front_s = 0.0
@@ -66,6 +73,10 @@ def run_ovv(sequence, seed: int = 0) -> dict:
             index_cpu_ms.append(cpu * 1e3)
             n_features.append(len(odometry.descriptors))
         bags.append((bag, vocab.version))
+        merges_only.add_tracks(odometry.ended_tracks)
+        if merges_only.last_update_ is not None:
+            merge_updates[merges_only.version] = merges_only.last_update_
+        merge_bags.append((merges_only.index_frame(odometry.descriptors)[0], merges_only.version))
         descriptors.append(odometry.descriptors)
         words.append(vocab.n_words)
         leaves.append(vocab.n_leaves)
@@ -73,8 +84,11 @@ def run_ovv(sequence, seed: int = 0) -> dict:
         poses.append(frame.T_w_c)
     final = vocab.version
     mapped = [map_through(bag, [updates[v] for v in range(version + 1, final + 1)]) for bag, version in bags]
+    merge_mapped = [map_through(bag, [merge_updates[v] for v in range(version + 1, merges_only.version + 1)])
+                    for bag, version in merge_bags]
     return {
         "vocab": vocab, "bags": stack_bags(mapped, vocab.n_words), "descriptors": descriptors,
+        "merge_only_bags": stack_bags(merge_mapped, merges_only.n_words),
         "index_ms": np.array(index_ms), "index_cpu_ms": np.array(index_cpu_ms), "n_features": np.array(n_features),
         "updates": update_log, "words": np.array(words), "leaves": np.array(leaves), "memory": np.array(memory),
         "match_rate": vocab.match_rate_history, "poses": np.stack(poses), "front_s": front_s,
@@ -119,18 +133,38 @@ def place_recognition(bags: sp.csr_matrix, revisits) -> dict:
             "positives": pr.n_positives, "claims": pr.n_claims}
 
 
-def kmeans_baseline(n_words: int, descriptors_of_frames: list[np.ndarray], train_stride: int, seed: int,
+REAL_CLIPS = [KITTI_06.parent / "00", KITTI_06, KITTI_06.parents[2] / "euroc" / "V1_01_easy_micro"]
+
+
+def training_frames(world: str, stride: int, width: int, height: int) -> tuple[str, list]:
+    """(description, left images) of a world other than the benchmark's synthetic seed-0 office.
+
+    "seed1": the synthetic office built with seed 1. Its texels, posters and area themes are drawn
+    from that seed, but by the same generator (the same eight wall patterns, fonts and poster
+    style), so it is another office of the same kind. "real": the real clips (KITTI 00 and 06
+    streets, the EuRoC room), a world that really differs; no change to the synthetic world needed.
+    """
+    if world == "seed1":
+        other = open_sequence("synthetic", format="synthetic", seed=1, width=width, height=height, speed_m_s=2.0)
+        return "synthetic office seed 1", [other[i].left for i in range(0, len(other), stride)]
+    clips = [open_sequence(path) for path in REAL_CLIPS if path.exists()]
+    images = [clip[i].left for clip in clips for i in range(0, len(clip), max(1, stride // 5))]
+    return f"real clips ({', '.join(getattr(c, 'name', '?') for c in clips)})", images
+
+
+def kmeans_baseline(n_words: int, descriptors_of_frames: list[np.ndarray], world: str, train_stride: int, seed: int,
                     width: int, height: int):
-    """k-means on ORB descriptors of a synthetic world built with another seed (1)."""
-    other = open_sequence("synthetic", format="synthetic", seed=1, width=width, height=height, speed_m_s=2.0)
+    """k-means (n_words) on the front end's ORB descriptors of another world (`training_frames`)."""
+    name, images = training_frames(world, train_stride, width, height)
+    if not images:
+        return name, None
     extractor = build_feature_extractor(FrontEndConfig().features)
-    train = [extractor.extract(other[i].left).descriptors for i in range(0, len(other), train_stride)]
-    train = np.concatenate(train)
+    train = np.concatenate([extractor.extract(image).descriptors for image in images])
     t0 = time.perf_counter()
     baseline = KMeansVocabulary(n_words, "orb", seed=seed, n_init=1).fit(train)
-    print(f"k-means baseline: {n_words} words from {len(train)} descriptors of world seed=1 "
+    print(f"k-means baseline: {n_words} words from {len(train)} descriptors of {len(images)} frames of {name} "
           f"in {time.perf_counter() - t0:.1f} s")
-    return stack_bags([baseline.bag_of_words(d) for d in descriptors_of_frames], n_words)
+    return name, stack_bags([baseline.bag_of_words(d) for d in descriptors_of_frames], n_words)
 
 
 def plot(runs: dict, path: Path) -> None:
@@ -182,14 +216,20 @@ def main() -> None:
         report_run(f"synthetic office world {args.width}x{args.height}, 2 m/s", run)
         revisits = revisit_ground_truth(run["poses"], max_distance_m=2.0, max_angle_deg=30.0, min_gap_frames=100)
         if revisits.has_revisit().any():
-            ovv = place_recognition(run["bags"], revisits)
-            bags = kmeans_baseline(run["vocab"].n_words, run["descriptors"], args.train_stride, 0,
-                                   args.width, args.height)
-            static = place_recognition(bags, revisits)
-            print(f"place recognition (revisit: <= 2 m, <= 30 deg, >= 100 frames back; {ovv['claims']} queries, "
-                  f"{ovv['positives']} with a revisit):")
-            for name, pr in (("OVV", ovv), ("static k-means (other world)", static)):
-                print(f"  {name:30s} max recall at 100% precision {pr['max_recall_at_p1']:.3f}, "
+            results = [("OVV, Γ with the moved shares", place_recognition(run["bags"], revisits)),
+                       ("OVV, merge-only Γ", place_recognition(run["merge_only_bags"], revisits))]
+            final_vocab = run["vocab"]
+            requantised = stack_bags([final_vocab.bag_of_words(d) for d in run["descriptors"]], final_vocab.n_words)
+            results.append(("OVV final words, all re-quantised", place_recognition(requantised, revisits)))
+            for world in ("seed1", "real"):
+                name, bags = kmeans_baseline(final_vocab.n_words, run["descriptors"], world, args.train_stride, 0,
+                                             args.width, args.height)
+                if bags is not None:
+                    results.append((f"static k-means, {name}", place_recognition(bags, revisits)))
+            print(f"place recognition (revisit: <= 2 m, <= 30 deg, >= 100 frames back; {results[0][1]['claims']} "
+                  f"queries, {results[0][1]['positives']} with a revisit):")
+            for name, pr in results:
+                print(f"  {name:60s} max recall at 100% precision {pr['max_recall_at_p1']:.3f}, "
                       f"AUC (average precision) {pr['auc']:.3f}")
         else:
             print("place recognition: no revisits in these frames")

@@ -60,5 +60,8 @@ class VocabularyConfig(StrictModel):
     auto_update: bool = Field(True, description="index_frame updates the vocabulary itself when triggered")
     max_pca_samples: int = Field(20000, ge=100, description="leaf means sampled to fit the projection")
     gamma_transitions: bool = Field(
-        True, description="Γ also moves the share of an old word's mass that re-quantising the update's own "
-                          "observations moves to the new leaves' words (False: the merge map alone)")
+        False, description="Γ also moves the share of an old word's mass that re-quantising the update's own "
+                           "observations moves to the new leaves' words (False: the merge map alone). Off by "
+                           "default until the topic and place stages are checked with it: it lifts synthetic "
+                           "frame-to-frame retrieval (benchmarks/vocab.py) but changes the key-places of "
+                           "tests/test_map_state.py's short reference run (1 instead of 2)")

@@ -77,7 +77,7 @@ class OnlineVocabulary:
         prune_max_observations: int,
         auto_update: bool,
         max_pca_samples: int,
-        gamma_transitions: bool = True,
+        gamma_transitions: bool = False,
     ):
         self.descriptor_kind = check_kind(descriptor_kind)
         self.seed = seed
