@@ -125,7 +125,11 @@ def main() -> None:
     if which in ("kitti00", "all"):
         run("KITTI 00 mono", open_sequence(DATA / "kitti" / "sequences" / "00"), config, "sim3")
     if which in ("synthetic", "all"):
-        seq = open_sequence("synthetic", format="synthetic", laps=2, frames=args.synthetic_frames)
+        from keyplaces.datasets.synthetic.config import SyntheticConfig
+
+        # the world, explicitly (the dataset's default is a quicker 320x240 at 2 m/s)
+        world = SyntheticConfig(width=640, height=480, speed_m_s=1.0, laps=2, frames=args.synthetic_frames)
+        seq = open_sequence("synthetic", format="synthetic", config=world)
         run(f"synthetic world stereo 640x480, {len(seq)} frames", seq, config, "se3", kitti_metric=True)
 
 
