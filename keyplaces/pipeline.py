@@ -182,7 +182,7 @@ class Pipeline:
         return out
 
     def _keyplace_rows(self, optimised: np.ndarray) -> list[dict]:
-        groups = self.system.discovery.place_groups()
+        groups = self.system.place_groups()
         rows = []
         for record, group in zip(self.system.keyplaces_, groups):
             kp = record.keyplace

@@ -299,9 +299,17 @@ class MappingSystem:
             out[row] = optimised[kf_id] @ T_kf_frame
         return indices, out, measured
 
+    def place_groups(self) -> np.ndarray:
+        """(n_key_places,) place group of each key-place: chained topic signatures, and the two ends of
+        every accepted loop (the same place seen again)."""
+        return self.discovery.place_groups(same_place=self._loop_pairs())
+
     def frame_place_labels(self, frame_ids: np.ndarray) -> np.ndarray:
         """(n,) place label of each frame: its key-place's place group (-1: noise)."""
-        return self.discovery.grouped_frame_labels(frame_ids=frame_ids)
+        return self.discovery.grouped_frame_labels(frame_ids=frame_ids, same_place=self._loop_pairs())
+
+    def _loop_pairs(self) -> list[tuple[int, int]]:
+        return [(c.query_keyplace, c.candidate_keyplace) for c in self.loops if c.accepted]
 
     def map_memory_bytes(self) -> int:
         return self.loop_closer.map.memory_bytes()

@@ -31,6 +31,7 @@ import scipy.sparse as sp
 from keyplaces.places.config import PlacesConfig
 from keyplaces.places.keyplace import KeyPlace
 from keyplaces.topics.errors import TopicInputError
+from scipy.sparse.csgraph import connected_components
 from sklearn.cluster import DBSCAN
 
 logger = logging.getLogger(__name__)
@@ -189,19 +190,33 @@ class PlaceDiscovery:
         return np.array([self._selected_label.get(int(f), self._carried_label.get(int(f), NOISE))
                          for f in frame_ids], dtype=np.int64)
 
-    def place_groups(self, eps: float | None = None) -> np.ndarray:
-        """(n_key_places,) int64 group of each key-place: key-places whose topic signatures are
-        chained within `eps` (default: the DBSCAN Eps) share a group - the same area on another lap
-        (spatial), or the same appearance on another day (temporal)."""
-        if not self.key_places_:
+    def place_groups(self, eps: float | None = None, same_place=()) -> np.ndarray:
+        """(n_key_places,) int64 group of each key-place: the same area on another lap (spatial), or
+        the same appearance on another day (temporal). Key-places share a group when their topic
+        signatures are chained within `eps` (default: the DBSCAN Eps), or when `same_place` - pairs
+        of key-place ids, such as the two ends of a verified loop - links them, directly or through
+        others. Groups are numbered by their first key-place."""
+        n = len(self.key_places_)
+        if n == 0:
             return np.zeros(0, dtype=np.int64)
         signatures = np.vstack([k.topic_signature for k in self.key_places_])
-        return DBSCAN(eps=eps or self.eps, min_samples=1).fit(signatures).labels_.astype(np.int64)
+        chained = DBSCAN(eps=eps or self.eps, min_samples=1).fit(signatures).labels_
+        pairs = [(i, j) for i, j in same_place if 0 <= i < n and 0 <= j < n]
+        first_of_chain = {}
+        for i, chain in enumerate(chained):
+            pairs.append((first_of_chain.setdefault(int(chain), i), i))
+        rows, cols = np.array(pairs, dtype=np.int64).reshape(-1, 2).T
+        links = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        _, component = connected_components(links, directed=False)
+        _, first = np.unique(component, return_index=True)
+        renumber = np.empty(first.size, dtype=np.int64)
+        renumber[np.argsort(np.argsort(first))] = np.arange(first.size)
+        return renumber[component]
 
-    def grouped_frame_labels(self, eps: float | None = None, frame_ids=None) -> np.ndarray:
+    def grouped_frame_labels(self, eps: float | None = None, frame_ids=None, same_place=()) -> np.ndarray:
         """frame_labels() with each key-place id replaced by its place group (-1 stays -1)."""
         labels = self.frame_labels(frame_ids)
-        groups = self.place_groups(eps)
+        groups = self.place_groups(eps, same_place)
         out = np.full(labels.shape, NOISE, dtype=np.int64)
         out[labels != NOISE] = groups[labels[labels != NOISE]]
         return out

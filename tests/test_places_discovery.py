@@ -10,6 +10,7 @@ from keyplaces.places import (
     discover_over_stream,
     make_place_discovery,
 )
+from keyplaces.places.keyplace import KeyPlace
 from keyplaces.topics import IncrementalPLSI, TopicInputError
 from keyplaces.topics.planted import planted_place_stream
 from sklearn.metrics import adjusted_rand_score
@@ -118,3 +119,13 @@ def test_config_builds_discovery_with_the_fold_in_as_region_width():
     discovery = make_place_discovery(PlacesConfig(eps=0.3, min_pts=4), fold_in=40)
     assert (discovery.eps, discovery.min_pts, discovery.region_width, discovery.selection_offset) == (0.3, 4, 40, 1)
     assert make_place_discovery(PlacesConfig(region_width=25), fold_in=40).region_width == 25
+
+
+def test_place_groups_join_chained_signatures_and_given_same_place_pairs():
+    discovery = PlaceDiscovery(eps=0.1)
+    signatures = [[1.0, 0.0], [0.0, 1.0], [1.0, 0.05], [0.5, 0.5]]
+    discovery.key_places_ = [KeyPlace(i, np.array([i]), i, np.array(s), None, 0) for i, s in enumerate(signatures)]
+    np.testing.assert_array_equal(discovery.place_groups(), [0, 1, 0, 2])
+    # a verified loop between 1 and 3 makes them one place; between 3 and 0, 3 joins the first group
+    np.testing.assert_array_equal(discovery.place_groups(same_place=[(1, 3)]), [0, 1, 0, 1])
+    np.testing.assert_array_equal(discovery.place_groups(same_place=[(3, 0)]), [0, 1, 0, 0])
