@@ -66,7 +66,7 @@ class TrackingConfig(StrictModel):
 class KeyframeConfig(StrictModel):
     """When a frame becomes a keyframe."""
 
-    min_tracked_ratio: float = Field(0.6, gt=0.0, le=1.0, description="tracked landmarks / reference keyframe's")
+    min_tracked_ratio: float = Field(0.45, gt=0.0, le=1.0, description="tracked landmarks / reference keyframe's")
     max_distance_m: float = Field(3.0, gt=0.0, description="distance to the reference keyframe (metric sensors)")
     max_rotation_deg: float = Field(10.0, gt=0.0)
     min_parallax_px: float = Field(30.0, gt=0.0, description="median parallax to the reference keyframe (mono)")
@@ -83,6 +83,11 @@ class BundleAdjustmentConfig(StrictModel):
     huber_k: float = Field(1.345, gt=0.0, description="Huber threshold in whitened units")
     max_landmarks: int = Field(1200, ge=50, description="landmarks in one adjustment at most")
     outlier_chi2: float = Field(7.815, gt=0.0, description="observations above this whitened error are dropped")
+    weak_link_tracked_fraction: float = Field(
+        0.1, ge=0.0, le=1.0, description="a keyframe tracking fewer than this share of the previous keyframe's "
+        "landmarks has a weak link to it (its associations are suspect)")
+    weak_link_sigma_scale: float = Field(
+        10.0, ge=1.0, description="a weak link's standard deviations are the adjustment's times this")
 
 
 class MonoConfig(StrictModel):

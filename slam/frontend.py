@@ -492,7 +492,26 @@ class FrontEnd:
             if kf.previous_id is not None and kf.previous_id in self.keyframes:
                 kf.T_prev_cur = invert(self.keyframes[kf.previous_id].T_w_c) @ kf.T_w_c
         if result.covariance_last is not None and window[-1].id == record.id:
-            record.covariance = result.covariance_last
+            record.covariance = self._link_covariance(record, result.covariance_last)
+
+    def _link_covariance(self, record: KeyframeRecord, covariance: np.ndarray) -> np.ndarray:
+        """The adjustment's covariance of a keyframe's link assumes its associations are right. A
+        keyframe reached through few landmarks of earlier keyframes (a sharp turn, a repetitive
+        texture) is where they are not, so its link is trusted less: the covariance is scaled."""
+        cfg = self.config.bundle_adjustment
+        previous = self.keyframes.get(record.previous_id) if record.previous_id is not None else None
+        if previous is None:
+            return covariance
+        tracked = sum(1 for i in record.landmark_ids[record.landmark_ids >= 0]
+                      if (lm := self.store.landmarks.get(int(i))) is not None and min(lm.keyframe_features) < record.id)
+        available = int(np.count_nonzero(previous.landmark_ids >= 0))
+        log.debug("keyframe %d (frame %d): %d of the previous keyframe's %d landmarks tracked", record.id,
+                  record.frame_index, tracked, available)
+        if tracked >= cfg.weak_link_tracked_fraction * available:
+            return covariance
+        log.info("keyframe %d (frame %d): link through %d tracked landmarks of %d; covariance scaled by %g^2",
+                 record.id, record.frame_index, tracked, available, cfg.weak_link_sigma_scale)
+        return covariance * cfg.weak_link_sigma_scale ** 2
 
     def _end_stale_tracks(self, index: int) -> list[FeatureTrack]:
         gap = self.config.tracking.track_max_gap
