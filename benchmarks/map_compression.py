@@ -43,20 +43,20 @@ from keyplaces.vocab.bow import stack_bags
 
 
 class DescriptorRecorder(LiveView):
-    """A disabled live view that keeps every frame's descriptors (the Pipeline's per-frame hook)."""
+    """A disabled live view (the Pipeline's per-frame hook) that keeps every frame's descriptors and
+    the bytes each keyframe's loop-closure data would take in a map (the front end keeps features
+    only inside its adjustment window)."""
 
     def __init__(self) -> None:
         super().__init__(enabled=False)
         self.descriptors: dict[int, np.ndarray] = {}
+        self.keyframe_bytes: dict[int, int] = {}
 
     def after_frame(self, frame, odometry, system) -> None:
         self.descriptors[int(odometry.index)] = np.array(odometry.descriptors, copy=True)
-
-
-def keyframe_data(system, kf_id: int) -> KeyframeData:
-    record = system.front_end.keyframe(kf_id)
-    return KeyframeData(record.keypoints, record.descriptors, record.points_c,
-                        frame_id=system.state.keyframe_frame.get(kf_id, -1))
+        if odometry.is_keyframe:
+            data = KeyframeData(odometry.keypoints, odometry.descriptors, odometry.points_c, frame_id=odometry.index)
+            self.keyframe_bytes[int(odometry.keyframe_id)] = data.nbytes
 
 
 def run_system(args) -> tuple[Pipeline, DescriptorRecorder, dict]:
@@ -92,7 +92,7 @@ def build_maps(pipeline: Pipeline, recorder: DescriptorRecorder):
     interval_map = single_frame_map("fixed interval", frame_counts, interval_frames)
 
     frame_to_kf = {f: kf for kf, f in keyframe_frames.items()}
-    kf_bytes = {kf: keyframe_data(system, kf).nbytes for kf in system.front_end.keyframes}
+    kf_bytes = recorder.keyframe_bytes
     memory = {
         "key-places": {"bags": keyplace_map.bag_bytes(),
                        "keyframes": sum(kf_bytes[r.node_id] for r in records),
@@ -104,22 +104,7 @@ def build_maps(pipeline: Pipeline, recorder: DescriptorRecorder):
     for m in memory.values():
         m["total"] = m["bags"] + m["keyframes"]
     memory["key-places@rep"] = memory["key-places"]
-    return frame_counts, (keyplace_map, keyplace_at_rep, all_map, interval_map), memory, bag_agreement(system, keyplace_map)
-
-
-def bag_agreement(system, keyplace_map) -> float:
-    """Cosine between the key-places' re-quantised bags and the bags the loop closer kept (mapped by Γ)."""
-    kept = {e.frame_id: e.bag for e in system.loop_closer.map.entries}
-    cosines = []
-    for row, frame in enumerate(keyplace_map.frames):
-        bag = kept.get(int(frame))
-        if bag is None or bag.shape[1] != keyplace_map.counts.shape[1]:
-            continue
-        a, b = keyplace_map.counts[row].toarray().ravel(), bag.toarray().ravel()
-        denominator = np.linalg.norm(a) * np.linalg.norm(b)
-        if denominator > 0:
-            cosines.append(float(a @ b / denominator))
-    return float(np.mean(cosines)) if cosines else float("nan")
+    return frame_counts, (keyplace_map, keyplace_at_rep, all_map, interval_map), memory
 
 
 def plot(curves: dict, path: Path) -> None:
@@ -157,7 +142,7 @@ def main() -> None:
     pipeline, recorder, summary = run_system(args)
     seq = pipeline.sequence
     laps = pipeline.config.synthetic.laps
-    frame_counts, maps, memory, agreement = build_maps(pipeline, recorder)
+    frame_counts, maps, memory = build_maps(pipeline, recorder)
     query = np.arange(len(seq) // laps, len(seq))
     query_counts = sp.csr_matrix(frame_counts[query])
     recognitions = {m.name: recognise(m, query_counts, query, seq.gt_poses, args.min_gap, args.max_distance,
@@ -166,8 +151,7 @@ def main() -> None:
 
     figures, curves = {}, {}
     print(f"\nqueries: frames {query[0]}..{query[-1]} ({len(query)}), with a true match in the all-frames map: "
-          f"{n_positives}; vocabulary {frame_counts.shape[1]} words; key-place bags vs loop closer's (cosine) "
-          f"{agreement:.3f}")
+          f"{n_positives}; vocabulary {frame_counts.shape[1]} words")
     header = f"{'map':<15} {'entries':>7} {'members':>7} {'reach.':>6} {'AP':>6} {'R@P100':>7} {'bags B':>10} {'keyframes B':>12} {'total B':>11} {'x all':>7}"
     print(header)
     print("-" * len(header))
@@ -194,7 +178,7 @@ def main() -> None:
     out = {"sequence": seq.name, "frames": len(seq), "laps": laps, "queries": len(query), "positives": n_positives,
            "min_gap_frames": args.min_gap, "max_distance_m": args.max_distance, "max_angle_deg": args.max_angle,
            "bags": "every frame's descriptors re-quantised with the final vocabulary",
-           "keyplace_bag_agreement_cosine": agreement, "maps": figures, "run": loop}
+           "maps": figures, "run": loop}
     (args.out / "map_compression.json").write_text(json.dumps(out, indent=1))
     print(f"wrote {args.out / 'map_compression.json'} and {args.out / 'map_compression_pr.png'}")
 

@@ -119,5 +119,3 @@ class FrontEndConfig(StrictModel):
     bundle_adjustment: BundleAdjustmentConfig = Field(default_factory=BundleAdjustmentConfig)
     mono: MonoConfig = Field(default_factory=MonoConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
-    keep_keyframes: int | None = Field(
-        None, ge=1, description="keyframe records kept for loop closure (None: all; images are never kept)")

@@ -236,6 +236,8 @@ class FrontEnd:
         linked = bool(self.segments)
         self.segments.append({"segment": len(self.segments), "start_frame": frame_index,
                               "start_keyframe": self._next_keyframe_id, "linked_by_prior": linked})
+        for kf_id in self._window:
+            self._slim(self.keyframes[kf_id])
         self._window = []
         if linked:
             log.info("frame %d: segment %d starts, linked to the last by the motion prior", frame_index,
@@ -454,13 +456,21 @@ class FrontEnd:
 
     def _prune(self) -> None:
         window = self.config.bundle_adjustment.window
+        for kf_id in self._window[:-window]:
+            self._slim(self.keyframes[kf_id])
         self._window = self._window[-window:]
-        keep = self.config.keep_keyframes
-        if keep is not None and len(self.keyframes) > keep:
-            for kf_id in sorted(self.keyframes)[:-keep]:
-                if kf_id not in self._window:
-                    del self.keyframes[kf_id]
         self.store.forget(set(self._window))
+
+    @staticmethod
+    def _slim(record: KeyframeRecord) -> None:
+        """A keyframe that left the adjustment window keeps its pose, link and landmark ids (the
+        covisibility evidence) but not its features: nothing reads them again (loop closure keeps
+        its own copy), and keeping them made memory grow by ~90 kB per keyframe."""
+        record.keypoints = np.zeros((0, 2), np.float32)
+        record.descriptors = record.descriptors[:0]
+        record.points_c = np.zeros((0, 3), np.float32)
+        record.u_right = np.zeros(0, np.float32)
+        record.scales = np.zeros(0, np.float32)
 
     def _adjust(self, record: KeyframeRecord) -> None:
         if not self.config.bundle_adjustment.enabled:

@@ -144,8 +144,10 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
     for i in range(k):
         parts = {name: ragged[name][i].copy() for name in ragged}
         n = len(parts["keypoints"])
-        if any(len(p) != n for p in parts.values()):
-            raise arrays.error(f"front-end keyframe {int(ids[i])}: its per-keypoint arrays differ in length")
+        if any(len(p) != n for name, p in parts.items() if name != "landmark_ids") \
+                or len(parts["landmark_ids"]) < n:
+            raise arrays.error(f"front-end keyframe {int(ids[i])}: its per-keypoint arrays differ in length "
+                               f"(landmark ids may outnumber the others only in a keyframe outside the window)")
         fe.keyframes[int(ids[i])] = KeyframeRecord(
             id=int(ids[i]), frame_index=int(frames[i]), timestamp=float(timestamps[i]), segment=int(segments[i]),
             previous_id=int_or_none(previous[i]), T_prev_cur=T_prev_cur[i].copy(),

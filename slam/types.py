@@ -55,7 +55,9 @@ class KeyframeRecord:
     covariance: (6, 6) float64 of it; T_w_c: (4, 4) float64 the composed global pose (kept current
     after each bundle adjustment). keypoints (N, 2) float32, descriptors (N, D), points_c (N, 3)
     float32 camera-frame points (NaN unknown), landmark_ids (N,) int64 (-1 none), u_right (N,)
-    float32 (NaN none), scales (N,) float32 keypoint octave scales.
+    float32 (NaN none), scales (N,) float32 keypoint octave scales. Once the keyframe has left the
+    bundle-adjustment window, only landmark_ids keeps its N rows: the other per-keypoint arrays
+    are emptied (0 rows).
     """
 
     id: int
