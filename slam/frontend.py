@@ -511,17 +511,30 @@ class FrontEnd:
         cfg = self.config.bundle_adjustment
         previous = self.keyframes.get(record.previous_id) if record.previous_id is not None else None
         if previous is None:
-            return covariance
+            return self._at_most_the_motion_prior(covariance)
         tracked = sum(1 for i in record.landmark_ids[record.landmark_ids >= 0]
                       if (lm := self.store.landmarks.get(int(i))) is not None and min(lm.keyframe_features) < record.id)
         available = int(np.count_nonzero(previous.landmark_ids >= 0))
         log.debug("keyframe %d (frame %d): %d of the previous keyframe's %d landmarks tracked", record.id,
                   record.frame_index, tracked, available)
         if tracked >= cfg.weak_link_tracked_fraction * available:
-            return covariance
+            return self._at_most_the_motion_prior(covariance)
         log.info("keyframe %d (frame %d): link through %d tracked landmarks of %d; covariance scaled by %g^2",
                  record.id, record.frame_index, tracked, available, cfg.weak_link_sigma_scale)
-        return covariance * cfg.weak_link_sigma_scale ** 2
+        return self._at_most_the_motion_prior(covariance * cfg.weak_link_sigma_scale ** 2)
+
+    def _at_most_the_motion_prior(self, covariance: np.ndarray) -> np.ndarray:
+        """The covariance with no direction less certain than the motion prior across a tracking loss:
+        eigenvalues clipped to 1 in the prior's whitened units. A nearly unobservable direction of the
+        adjustment (sigmas of metres or radians) otherwise makes the pose graph's system indeterminate."""
+        loss = self.config.loss
+        sigmas = np.array([loss.prior_sigma_rot_rad] * 3 + [loss.prior_sigma_trans_m] * 3)
+        whitened = covariance / np.outer(sigmas, sigmas)
+        values, vectors = np.linalg.eigh(0.5 * (whitened + whitened.T))
+        if values.max() <= 1.0:
+            return covariance
+        clipped = (vectors * np.minimum(values, 1.0)) @ vectors.T
+        return clipped * np.outer(sigmas, sigmas)
 
     def _end_stale_tracks(self, index: int) -> list[FeatureTrack]:
         gap = self.config.tracking.track_max_gap
