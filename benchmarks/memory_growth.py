@@ -3,7 +3,7 @@
 Run as `python3 benchmarks/memory_growth.py [--frames 10000] [--every 500]`. The office world is
 walked for as many laps as the frames need (320x240, 2 m/s, 384 frames a lap) through the whole
 MappingSystem, with no results folder. Every `--every` frames it prints the process's resident
-memory (VmRSS from /proc, Linux) beside what the stages hold: the vocabulary's and the key-place
+memory (VmRSS from /proc after glibc's malloc_trim, Linux) beside what the stages hold: the vocabulary's and the key-place
 map's bytes, the front end's keyframes, the topic window and the pose graph's nodes. The slope of
 the resident memory over the second half of the run, in kB per frame, is the growth figure; the
 key-place map is expected to grow with the places, everything else should not.
@@ -17,6 +17,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import ctypes  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 
@@ -31,7 +32,12 @@ FRAMES_PER_LAP = 384  # the default office loop (80 m) at 2 m/s and 10 Hz
 
 
 def resident_mb() -> float:
-    """The process's resident set size in MB (VmRSS), NaN where /proc is not available."""
+    """The process's resident set size in MB (VmRSS), NaN where /proc is not available. glibc's
+    freed-but-kept heap is handed back first (malloc_trim), so the figure is the memory in use."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
     try:
         with open("/proc/self/status") as status:
             for line in status:

@@ -128,6 +128,9 @@ class PoseGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip
+        # QR, not the default Cholesky: bundle-adjustment covariances with condition numbers near 1e6
+        # made Cholesky report an indeterminate system (the KITTI-00 town, 870 nodes) that QR solves.
+        params.setFactorization("QR")
         self.isam_ = gtsam.ISAM2(params)
         self.initial_: dict[int, np.ndarray] = {}
         self.factors_: dict[int, _FactorRecord] = {}
