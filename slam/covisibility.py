@@ -59,6 +59,13 @@ class CovisibilityGraph:
         items = sorted(self._weights.get(kf_id, {}).items(), key=lambda kv: (-kv[1], kv[0]))
         return items[:k]
 
+    def forget_landmarks(self, landmark_ids) -> None:
+        """Drop the observer sets of landmarks no keyframe can observe again (the front end has
+        forgotten them). Their edges keep the weights they already added; without this the sets
+        of every landmark ever seen made memory grow by ~50 kB per frame."""
+        for landmark_id in landmark_ids:
+            self._observers.pop(int(landmark_id), None)
+
     def observers(self, landmark_id: int) -> set[int]:
         return set(self._observers.get(landmark_id, ()))
 

@@ -459,7 +459,7 @@ class FrontEnd:
         for kf_id in self._window[:-window]:
             self._slim(self.keyframes[kf_id])
         self._window = self._window[-window:]
-        self.store.forget(set(self._window))
+        self.covisibility.forget_landmarks(self.store.forget(set(self._window)))
 
     @staticmethod
     def _slim(record: KeyframeRecord) -> None:

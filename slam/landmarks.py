@@ -80,9 +80,11 @@ class LandmarkStore:
                 out.append(lm.to_track())
         return out
 
-    def forget(self, keep_keyframes: set[int]) -> None:
-        """Drop inactive landmarks no keyframe in keep_keyframes observes (they can no longer change)."""
+    def forget(self, keep_keyframes: set[int]) -> list[int]:
+        """Drop inactive landmarks no keyframe in keep_keyframes observes (they can no longer change).
+        -> the ids dropped."""
         dead = [i for i, lm in self.landmarks.items()
                 if i not in self.active and not (lm.keyframe_features.keys() & keep_keyframes)]
         for i in dead:
             del self.landmarks[i]
+        return dead

@@ -40,6 +40,11 @@ def test_covisibility_counts_shared_landmarks_by_hand():
     assert graph.weight(0, 1) == 2 and graph.weight(1, 2) == 1 and graph.weight(0, 2) == 1
     graph.remove_observation(0, 4)
     assert graph.weight(0, 2) == 0 and 2 not in dict(graph.best_neighbours(0, 5))
+    # landmarks no keyframe can see again lose their observer sets, not the weights they added
+    graph.forget_landmarks([2, 3])
+    assert graph.observers(2) == set() and graph.weight(0, 1) == 2
+    graph.add_keyframe(3, [5, 6])
+    assert graph.weight(3, 1) == 1 and graph.weight(3, 2) == 2 and graph.weight(3, 0) == 0
 
 
 def test_kitti06_stereo_accuracy(kitti06, kitti06_run):
