@@ -44,23 +44,31 @@ def write_state(path: str | Path, header: dict, arrays: dict[str, np.ndarray]) -
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def read_state(path: str | Path) -> tuple[dict, StateArrays]:
-    """(header, arrays) of a state file written by `write_state`; StateFileError when it is not one."""
-    path = Path(path)
+def read_npz_with_header(path: Path, what: str) -> tuple[object, dict[str, np.ndarray]]:
+    """(the parsed JSON `header` entry, the other arrays) of an `.npz` read with allow_pickle=False;
+    StateFileError naming `path` and `what` ("keyplaces map", ...) when the file is missing,
+    unreadable, or has no valid header. The caller checks the header's format and version."""
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}
     except FileNotFoundError:
-        raise StateFileError(f"{path}: map file not found") from None
+        raise StateFileError(f"{path}: no such {what} file") from None
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
-        raise StateFileError(f"{path}: not a readable keyplaces map file, truncated or foreign "
+        raise StateFileError(f"{path}: not a readable {what} file, truncated or foreign "
                              f"({exc.__class__.__name__}: {exc})") from None
     if "header" not in arrays:
-        raise StateFileError(f"{path}: not a keyplaces map file (no header entry)")
+        raise StateFileError(f"{path}: not a {what} file (no header entry)")
     try:
         header = json.loads(arrays.pop("header").tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
-        raise StateFileError(f"{path}: the header is not valid JSON ({exc})") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise StateFileError(f"{path}: the {what} header is not valid JSON ({exc})") from None
+    return header, arrays
+
+
+def read_state(path: str | Path) -> tuple[dict, StateArrays]:
+    """(header, arrays) of a state file written by `write_state`; StateFileError when it is not one."""
+    path = Path(path)
+    header, arrays = read_npz_with_header(path, "keyplaces map")
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         found = header.get("format") if isinstance(header, dict) else type(header).__name__
         raise StateFileError(f"{path}: format {found!r} is not {FORMAT_NAME!r} (not a keyplaces map file)")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ from sklearn.cluster import MiniBatchKMeans
 from threadpoolctl import threadpool_limits
 
 from keyplaces.errors import StateFileError
+from keyplaces.state import read_npz_with_header
 from keyplaces.vocab.bow import counts_vector
 from keyplaces.vocab.descriptors import DescriptorError, check_kind, descriptor_vectors
 
@@ -109,17 +109,14 @@ class KMeansVocabulary:
     def load(cls, path: str | Path) -> KMeansVocabulary:
         """The vocabulary saved at `path`; StateFileError naming the file when it is missing, truncated or foreign."""
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as archive:
-                header = json.loads(archive["header"].tobytes().decode("utf-8"))
-                centres = archive["centres"]
-        except FileNotFoundError:
-            raise StateFileError(f"{path}: no such k-means vocabulary file") from None
-        except (OSError, EOFError, zipfile.BadZipFile, ValueError, KeyError, UnicodeDecodeError) as exc:
-            raise StateFileError(f"{path}: not a k-means vocabulary file ({exc})") from None
+        header, arrays = read_npz_with_header(path, "k-means vocabulary")
         if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-            raise StateFileError(f"{path}: not a k-means vocabulary file (format {header.get('format')!r}, "
+            found = header.get("format") if isinstance(header, dict) else type(header).__name__
+            raise StateFileError(f"{path}: not a k-means vocabulary file (format {found!r}, "
                                  f"expected {FORMAT_NAME!r})")
+        if "centres" not in arrays:
+            raise StateFileError(f"{path}: not a k-means vocabulary file (no centres)")
+        centres = arrays["centres"]
         if header.get("format_version") != FORMAT_VERSION:
             raise StateFileError(f"{path}: k-means vocabulary format version {header.get('format_version')!r}, "
                                  f"this keyplaces reads {FORMAT_VERSION}")

@@ -9,12 +9,12 @@ naming the file.
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from keyplaces.errors import StateFileError
+from keyplaces.state import read_npz_with_header
 from keyplaces.vocab.clusters import ClusterStats
 from keyplaces.vocab.descriptors import DESCRIPTOR_BYTES
 from keyplaces.vocab.fisher import FisherCriterion
@@ -75,19 +75,7 @@ def save_vocabulary(vocabulary, path: str | Path) -> Path:
 
 
 def _read(path: Path) -> tuple[dict, dict]:
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
-    except FileNotFoundError:
-        raise StateFileError(f"{path}: vocabulary file not found") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
-        raise StateFileError(f"{path}: not a readable vocabulary file ({exc.__class__.__name__}: {exc})") from None
-    if "header" not in arrays:
-        raise StateFileError(f"{path}: not a keyplaces vocabulary file (no header)")
-    try:
-        header = json.loads(arrays.pop("header").tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StateFileError(f"{path}: vocabulary header is not valid JSON ({exc})") from None
+    header, arrays = read_npz_with_header(path, "keyplaces vocabulary")
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         found = header.get("format") if isinstance(header, dict) else type(header).__name__
         raise StateFileError(f"{path}: format {found!r} is not {FORMAT_NAME!r}")
