@@ -95,26 +95,24 @@ def ground_truth_in_folder(results_dir: Path) -> tuple[np.ndarray | None, np.nda
     return None
 
 
-def read_loop_candidates(results_dir: Path) -> list[dict] | None:
-    """The rows of `loops.json` (None when the folder has none)."""
-    path = results_dir / "loops.json"
+def _json_rows(path: Path, key: str) -> list[dict] | None:
+    """The list under `key` in the JSON file at `path` (None when there is no such file)."""
     if not path.exists():
         return None
-    rows = read_json_file(path).get("candidates")
+    rows = read_json_file(path).get(key)
     if not isinstance(rows, list):
-        raise EvaluationError(f"{path}: expected {{\"candidates\": [...]}}")
+        raise EvaluationError(f"{path}: expected {{\"{key}\": [...]}}")
     return rows
+
+
+def read_loop_candidates(results_dir: Path) -> list[dict] | None:
+    """The rows of `loops.json` (None when the folder has none)."""
+    return _json_rows(results_dir / "loops.json", "candidates")
 
 
 def read_keyplaces(results_dir: Path) -> list[dict] | None:
     """The rows of `keyplaces.json` (None when the folder has none)."""
-    path = results_dir / "keyplaces.json"
-    if not path.exists():
-        return None
-    rows = read_json_file(path).get("key_places")
-    if not isinstance(rows, list):
-        raise EvaluationError(f"{path}: expected {{\"key_places\": [...]}}")
-    return rows
+    return _json_rows(results_dir / "keyplaces.json", "key_places")
 
 
 def frames_to_ground_truth(frames: np.ndarray, frame_times: dict[int, float], gt_times: np.ndarray | None,
