@@ -171,6 +171,7 @@ class Pipeline:
             "predicted_frames": np.flatnonzero(has_estimate & ~self._measured(measured, n)).tolist(),
             "status_counts": {s: int((statuses == s).sum()) for s in ("tracked", "initializing", "lost", "predicted")},
             "time_per_stage": self.timer.summary(),
+            "loop_closure_time": system.loop_timer.summary(),
         })
         if seq.gt_poses is not None or seq.gt_place_labels is not None:
             self.summary["ground_truth"] = evaluate_against_ground_truth(seq, system, odometry, optimised)

@@ -91,6 +91,7 @@ class MappingSystem:
         self.fallback_links_: list[int] = []
         self.snapshot_windows = snapshot_windows
         self.timer = StageTimer()
+        self.loop_timer = StageTimer()  # within the loopclosure stage: per key-place query, graph updates
         self.state = MappingState()
         self.keyplaces_: list[KeyPlaceRecord] = []
         self.snapshots_: list[WindowSnapshot] = []
@@ -199,7 +200,8 @@ class MappingSystem:
         for kf_id in ready:
             self._add_keyframe_to_graph(kf_id)
         if ready and not self.sparse:
-            self.graph.update()
+            with self.loop_timer.stage("graph_update"):
+                self.graph.update()
 
     def _add_keyframe_to_graph(self, kf_id: int) -> None:
         record = self.front_end.keyframe(kf_id)
@@ -247,8 +249,10 @@ class MappingSystem:
         keyframe = self._keyframe_data[kf_id]
         bag = sp.csr_matrix(self.vocabulary.bag_of_words(keyframe.descriptors), dtype=np.float64)
         entry = KeyPlaceEntry(keyplace.id, kf_id, keyplace.representative_id, keyframe, bag)
-        self.graph.update()
-        self.loop_closer.close(entry, self.graph)
+        with self.loop_timer.stage("graph_update"):
+            self.graph.update()
+        with self.loop_timer.stage("keyplace_query_and_check"):
+            self.loop_closer.close(entry, self.graph)
 
     # ------------------------------------------------------------------ persistence
 

@@ -116,6 +116,11 @@ def run_summary_table(summary: dict) -> Table:
     for stage, stats in (summary.get("time_per_stage") or {}).items():
         per_frame = 1e3 * stats["total_s"] / frames if frames else None
         table.add_row(f"{stage}", f"{_fmt(per_frame, 3)} ms/frame")
+    for part, label in (("keyplace_query_and_check", "loop query + check"), ("graph_update", "pose-graph update")):
+        stats = (summary.get("loop_closure_time") or {}).get(part)
+        if stats:
+            table.add_row(f"  {label}", f"{stats['median_ms']:.2f} ms median, {stats['max_ms']:.1f} max "
+                                        f"({stats['calls']} calls)")
     if summary.get("wall_time_s") is not None:
         table.add_row("wall time", f"{summary['wall_time_s']:.1f} s")
     return table
