@@ -129,17 +129,20 @@ def test_merging_two_words_combines_their_rows_and_keeps_the_model_consistent(st
     assert np.all(np.isfinite(model.p_z_d_))
 
 
-def test_permuting_word_ids_changes_nothing_but_the_ids(stream):
+# float32 products sum a document's words in another order once the ids are permuted: equal up to
+# float32 rounding (measured 1e-7 on p(z|d)); float64 products agree to 1e-16.
+@pytest.mark.parametrize("precision, atol", [("float64", 1e-8), ("float32", 1e-6)])
+def test_permuting_word_ids_changes_nothing_but_the_ids(stream, precision, atol):
     n_words = stream.X.shape[1]
     permutation = np.random.default_rng(0).permutation(n_words)
     gamma = sp.csr_matrix((np.ones(n_words), (permutation, np.arange(n_words))), shape=(n_words, n_words))
     update = VocabularyUpdate(version=1, gamma=gamma, n_words_old=n_words, n_words_new=n_words)
-    plain = feed(IncrementalPLSI(5, window=300, fold_in=50, seed=0), stream.X)
-    remapped = feed(IncrementalPLSI(5, window=300, fold_in=50, seed=0), stream.X[:350])
+    plain = feed(IncrementalPLSI(5, window=300, fold_in=50, precision=precision, seed=0), stream.X)
+    remapped = feed(IncrementalPLSI(5, window=300, fold_in=50, precision=precision, seed=0), stream.X[:350])
     remapped.remap_words(update)
     feed(remapped, (stream.X[350:] @ gamma.T).tocsr())
-    np.testing.assert_allclose(remapped.p_z_d_, plain.p_z_d_, atol=1e-8)
-    np.testing.assert_allclose(remapped.p_w_z_[permutation], plain.p_w_z_, atol=1e-8)
+    np.testing.assert_allclose(remapped.p_z_d_, plain.p_z_d_, atol=atol)
+    np.testing.assert_allclose(remapped.p_w_z_[permutation], plain.p_w_z_, atol=atol)
 
 
 def test_growing_vocabulary_adds_new_words_in_step_3():

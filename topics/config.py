@@ -32,6 +32,9 @@ class TopicsConfig(StrictModel):
     window_max_iter: int = Field(5, ge=1, description="EM iterations on the window in step 4 (the paper: 5-15; "
                                  "warm-started, K <= 10 converges in 2-5, larger K keeps creeping)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
+    precision: Literal["float32", "float64"] = Field(
+        "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
+        "log-likelihood sums stay float64); float32 halves their memory traffic")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 
     @model_validator(mode="after")

@@ -15,7 +15,13 @@ equations (9) and (11) of the paper by passing p(d|z) and p(z|w) in the roles of
 The E-step walks the documents: for document d it gathers the rows of phi of d's words once,
 P_d = phi[words(d)] (n_d, K), and uses that block for both q(d, .) = P_d @ theta[d] and
 (R @ phi)[d] = r_d @ P_d, two BLAS matrix-vector products on a block that stays in cache. R.T @ theta
-is scipy's CSC product on R's transposed view (no transpose is built). Everything is float64.
+is scipy's CSC product on R's transposed view (no transpose is built).
+
+Precision: a SparseCounts carries the dtype its products run in (float64 by default; the models use
+float32, which halves the memory traffic of the gathers and sparse products that bound an E-step).
+The parameters, the expected counts the E-step returns and the M-step's normalisation stay float64,
+and the log-likelihood is summed in float64, so rounding in float32 products perturbs each q(d,w)
+by ~1e-7 relative and the log-likelihood by ~1e-11 relative, far below EM's increments.
 """
 
 from __future__ import annotations
@@ -27,6 +33,10 @@ import scipy.sparse as sp
 
 # Floor on q(d, w): a word a model gives exactly zero probability would otherwise make log(0).
 _Q_FLOOR = 1e-300
+# float32 products: parameters below this count as 0 (a product of two stays a normal float32),
+# and q(d, w) is floored higher so that f(d, w) / q(d, w) cannot overflow.
+_FLOAT32_PARAMETER_FLOOR = 1e-18
+_FLOAT32_Q_FLOOR = 1e-30
 # Parameters below this are 0: any product of two others stays a normal float (see _flush_tiny).
 _PARAMETER_FLOOR = 1e-100
 # Below this many entries per row on average, the per-row loop's Python overhead outweighs the
@@ -54,13 +64,18 @@ def row_index(X: sp.csr_matrix) -> np.ndarray:
 class SparseCounts:
     """A CSR count matrix with what every E-step on it needs, computed once per matrix.
 
-    X: (n_docs, n_words) CSR float64 with sorted indices. bounds: the row pointer as Python ints;
-    row_words: one (n_d,) view of X.indices per row; rows: (nnz,) row of each entry (only for
+    X: (n_docs, n_words) CSR float64 with sorted indices. dtype: float64 or float32, the precision
+    of the E-step's products; data: (nnz,) X.data in that dtype. bounds: the row pointer as Python
+    ints; row_words: one (n_d,) view of X.indices per row; rows: (nnz,) row of each entry (only for
     matrices of short rows, which take the vectorised path); the scratch buffers of the E-step.
     """
 
-    def __init__(self, X: sp.csr_matrix):
+    def __init__(self, X: sp.csr_matrix, dtype=np.float64):
         self.X = X
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
+            raise ValueError(f"E-step precision must be float64 or float32, got {self.dtype}")
+        self.data = X.data.astype(self.dtype, copy=False)
         self.row_lengths = np.diff(X.indptr)
         self.use_row_loop = X.nnz >= _MIN_ROW_NNZ_FOR_LOOP * max(X.shape[0], 1)
         if self.use_row_loop:
@@ -73,27 +88,53 @@ class SparseCounts:
         self._block = np.empty((0, 0))
 
     def block_buffer(self, n_topics: int) -> np.ndarray:
-        """(max row length, n_topics) float64 scratch for the gathered rows of phi."""
+        """(max row length, n_topics) scratch in self.dtype for the gathered rows of phi."""
         longest = int(self.row_lengths.max()) if self.row_lengths.size else 0
-        if self._block.shape != (longest, n_topics):
-            self._block = np.empty((longest, n_topics))
+        if self._block.shape != (longest, n_topics) or self._block.dtype != self.dtype:
+            self._block = np.empty((longest, n_topics), self.dtype)
         return self._block
+
+    def cast(self, values: np.ndarray) -> np.ndarray:
+        """values in the precision of the products (no copy when they already are); cast to
+        float32, entries below `_FLOAT32_PARAMETER_FLOOR` become 0 (no subnormal products)."""
+        if values.dtype == self.dtype:
+            return values
+        out = values.astype(self.dtype)
+        if self.dtype == np.float32:
+            out[out < _FLOAT32_PARAMETER_FLOOR] = 0.0
+        return out
+
+    def ratio_matrix(self, ratio: np.ndarray) -> sp.csr_matrix:
+        """R: the (n_docs, n_words) CSR matrix of `ratio` (nnz,) on X's structure."""
+        return sp.csr_matrix((ratio, self.X.indices, self.X.indptr), shape=self.X.shape)
+
+
+def _q_floor(dtype: np.dtype) -> float:
+    """The floor on q(d, w) of products in `dtype`."""
+    return _FLOAT32_Q_FLOOR if dtype == np.float32 else _Q_FLOOR
+
+
+def _log_likelihood(weights: np.ndarray, q: np.ndarray) -> float:
+    """sum weights * log(q), the logarithms and the sum in float64 whatever q's precision."""
+    return float(np.dot(weights, np.log(q, dtype=np.float64)))
 
 
 def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray,
               gathered: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(q (nnz,), ratio (nnz,), R @ phi (n_docs, K)) one document at a time (see the module doc).
 
-    gathered: (nnz, K) phi[X.indices] when phi is fixed across calls (cached by the caller), else
-    None and each document's rows of phi are gathered into a scratch block.
+    theta, phi, weights in counts.dtype, as are the results. gathered: (nnz, K) phi[X.indices]
+    when phi is fixed across calls (cached by the caller), else None and each document's rows of
+    phi are gathered into a scratch block.
     """
     X = counts.X
-    q = np.empty(X.nnz)
-    ratio = np.empty(X.nnz)
-    r_phi = np.zeros((X.shape[0], theta.shape[1]))
+    q = np.empty(X.nnz, counts.dtype)
+    ratio = np.empty(X.nnz, counts.dtype)
+    r_phi = np.zeros((X.shape[0], theta.shape[1]), counts.dtype)
     buffer = counts.block_buffer(theta.shape[1]) if gathered is None else None
     bounds, row_words = counts.bounds, counts.row_words
     take, dot, maximum, divide = phi.take, np.dot, np.maximum, np.divide
+    q_floor = _q_floor(counts.dtype)
     for d in counts.nonempty_rows:
         start, stop = bounds[d], bounds[d + 1]
         if gathered is None:
@@ -104,7 +145,7 @@ def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights:
         q_d = q[start:stop]
         r_d = ratio[start:stop]
         dot(block, theta[d], out=q_d)
-        maximum(q_d, _Q_FLOOR, out=q_d)
+        maximum(q_d, q_floor, out=q_d)
         divide(weights[start:stop], q_d, out=r_d)
         dot(r_d, block, out=r_phi[d])
     return q, ratio, r_phi
@@ -112,7 +153,7 @@ def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights:
 
 def _pairwise_dot(theta: np.ndarray, phi: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """(nnz,) q = sum_z theta[rows, z] phi[cols, z], in chunks that stay in cache."""
-    q = np.empty(rows.size)
+    q = np.empty(rows.size, theta.dtype)
     chunk = max(512, 65536 // max(theta.shape[1], 1))
     for start in range(0, rows.size, chunk):
         stop = start + chunk
@@ -123,12 +164,10 @@ def _pairwise_dot(theta: np.ndarray, phi: np.ndarray, rows: np.ndarray, cols: np
 def _vectorised(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The same triple as `_row_loop` for matrices of many short rows."""
-    X = counts.X
-    q = _pairwise_dot(theta, phi, counts.rows, X.indices)
-    np.maximum(q, _Q_FLOOR, out=q)
+    q = _pairwise_dot(theta, phi, counts.rows, counts.X.indices)
+    np.maximum(q, _q_floor(q.dtype), out=q)
     ratio = weights / q
-    r_phi = sp.csr_matrix((ratio, X.indices, X.indptr), shape=X.shape) @ phi
-    return q, ratio, r_phi
+    return q, ratio, counts.ratio_matrix(ratio) @ phi
 
 
 def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndarray,
@@ -141,14 +180,15 @@ def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndar
     if not isinstance(counts, SparseCounts):
         counts = SparseCounts(counts)
     X = counts.X
+    weights_c = counts.data if weights is None else counts.cast(weights)
     weights = X.data if weights is None else weights
     kernel = _row_loop if counts.use_row_loop else _vectorised
-    q, ratio, r_phi = kernel(counts, theta, phi, weights)
-    log_likelihood = float(weights @ np.log(q))
+    theta_c = counts.cast(theta)
+    q, ratio, r_phi = kernel(counts, theta_c, counts.cast(phi), weights_c)
+    log_likelihood = _log_likelihood(weights, q)
     n_dz = theta * r_phi
     if need_words:
-        R = sp.csr_matrix((ratio, X.indices, X.indptr), shape=X.shape)
-        n_wz = phi * (R.T @ theta)
+        n_wz = phi * (counts.ratio_matrix(ratio).T @ theta_c)
     else:
         n_wz = np.zeros((0, theta.shape[1]))
     return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood)
@@ -218,13 +258,14 @@ def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarra
                        ) -> tuple[np.ndarray, np.ndarray, list[float], ExpectedCounts]:
     """run_em(fix_phi=True) with phi[X.indices] gathered once: the same iterates, fewer gathers."""
     X = counts_x.X
-    gathered = phi.take(X.indices, axis=0)
+    phi_c = counts_x.cast(phi)
+    gathered = phi_c.take(X.indices, axis=0)
     history: list[float] = []
     counts = None
     for _ in range(max_iter):
-        q, _, r_phi = _row_loop(counts_x, theta, phi, X.data, gathered)
+        q, _, r_phi = _row_loop(counts_x, counts_x.cast(theta), phi_c, counts_x.data, gathered)
         counts = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])),
-                                log_likelihood=float(X.data @ np.log(q)))
+                                log_likelihood=_log_likelihood(X.data, q))
         history.append(counts.log_likelihood)
         theta = normalise_rows(counts.n_dz)
         if converged(history, tol):

@@ -53,6 +53,9 @@ class IncrementalPLSI(BufferedWindowModel):
       log_likelihood_: window log-likelihood at the end of each update;
       updates_: one dict per update (sizes, iterations, EM history, seconds).
 
+    precision: "float32" (default) or "float64", the arithmetic of the E-step's products; the
+    parameters above stay float64 either way (see keyplaces.topics.em).
+
     Documents are buffered: an update runs when `initial_size` (first) or `fold_in` (later)
     documents are pending, so the result does not depend on how the caller batches them.
     `flush()` processes what is pending at the end of a stream, even fewer than a fold-in.
@@ -61,7 +64,7 @@ class IncrementalPLSI(BufferedWindowModel):
     def __init__(self, n_topics: int = 10, window: int = 500, fold_in: int = 50,
                  initial_size: int | None = None, init_max_iter: int = 200, init_tol: float = 1e-6,
                  fold_in_max_iter: int = 10, fold_in_tol: float = 1e-4, window_max_iter: int = 5,
-                 window_tol: float = 1e-4, seed: int = 0):
+                 window_tol: float = 1e-4, precision: str = "float32", seed: int = 0):
         self.n_topics = n_topics
         self.window = window
         self.fold_in = fold_in
@@ -72,8 +75,13 @@ class IncrementalPLSI(BufferedWindowModel):
         self.fold_in_tol = fold_in_tol
         self.window_max_iter = window_max_iter
         self.window_tol = window_tol
+        self.precision = precision
         self.seed = seed
         self._init_buffer()
+
+    def _counts(self, X: sp.csr_matrix) -> SparseCounts:
+        """X with its E-step structure, products in `precision` (float32 or float64)."""
+        return SparseCounts(X, np.dtype(self.precision))
 
     # ------------------------------------------------------------------ public API
 
@@ -107,7 +115,7 @@ class IncrementalPLSI(BufferedWindowModel):
         n_model_words = self.p_w_z_.shape[0]
         X = with_n_words(X, n_model_words) if X.shape[1] <= n_model_words else X[:, :n_model_words]
         theta = normalise_rows(np.zeros((X.shape[0], self.n_topics)))
-        theta, _, _, _ = run_em(X, theta, self.p_w_z_, max_iter or self.fold_in_max_iter,
+        theta, _, _, _ = run_em(self._counts(X), theta, self.p_w_z_, max_iter or self.fold_in_max_iter,
                                 self.fold_in_tol, fix_phi=True)
         return theta
 
@@ -133,7 +141,7 @@ class IncrementalPLSI(BufferedWindowModel):
 
     def _initial_fit(self, X: sp.csr_matrix, ids: np.ndarray) -> dict:
         theta, phi = random_start(X, self.n_topics, np.random.default_rng(self.seed))
-        theta, phi, history, _ = run_em(X, theta, phi, self.init_max_iter, self.init_tol)
+        theta, phi, history, _ = run_em(self._counts(X), theta, phi, self.init_max_iter, self.init_tol)
         self.X_, self.doc_ids_, self.p_z_d_, self.p_w_z_ = X, ids, theta, phi
         self.window_start_ = 0
         self.log_likelihood_: list[float] = []
@@ -162,7 +170,7 @@ class IncrementalPLSI(BufferedWindowModel):
         X_new_old_words = keep_columns(X_batch, old_words)
         theta_new = normalise_rows(np.zeros((X_batch.shape[0], K)))
         theta_new, _, fold_history, _ = run_em(
-            X_new_old_words, theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
+            self._counts(X_new_old_words), theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
         clock.append(time.process_time())
 
         # Step 3: add the new words with p(d_new|z) fixed (equations 9 and 11).
@@ -174,7 +182,7 @@ class IncrementalPLSI(BufferedWindowModel):
             p_d_z_new = normalise_columns(theta_new * lengths[:, None])
             p_z_w = normalise_rows(np.zeros((new_word_ids.size, K)))
             p_z_w, word_history, words_block = fold_in_words(
-                X_batch[:, new_word_ids], p_d_z_new, p_z_w, self.fold_in_max_iter, self.fold_in_tol)
+                self._counts(X_batch[:, new_word_ids]), p_d_z_new, p_z_w, self.fold_in_max_iter, self.fold_in_tol)
             word_iterations = len(word_history)
         clock.append(time.process_time())
 
@@ -182,7 +190,7 @@ class IncrementalPLSI(BufferedWindowModel):
         # E-step over the window (the new docs x new words entries weighted 0: step 3 gave theirs),
         # M-step, then EM on the whole window, every E-step on the same cached structure.
         X_window = sp.vstack([X_old, X_batch], format="csr")
-        window_counts = SparseCounts(X_window)
+        window_counts = self._counts(X_window)
         weights = X_window.data.copy()
         first_new = X_window.indptr[X_old.shape[0]]
         weights[first_new:][new_words[X_window.indices[first_new:]]] = 0.0
@@ -220,4 +228,4 @@ def make_topic_model(config: TopicsConfig, run_seed: int = 0):
         initial_size=config.initial_size, init_max_iter=config.init_max_iter,
         init_tol=config.init_tol, fold_in_max_iter=config.fold_in_max_iter,
         fold_in_tol=config.fold_in_tol, window_max_iter=config.window_max_iter,
-        window_tol=config.window_tol, seed=run_seed if config.seed is None else config.seed)
+        window_tol=config.window_tol, precision=config.precision, seed=run_seed if config.seed is None else config.seed)

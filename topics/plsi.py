@@ -8,6 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 from keyplaces.topics.counts import as_counts
 from keyplaces.topics.em import (
+    SparseCounts,
     log_likelihood,
     normalise_columns,
     normalise_rows,
@@ -33,20 +34,24 @@ class PLSI:
     """pLSI with K topics fitted by EM on all documents at once.
 
     After fit: p_z_d_ (n_docs, K) float64, p_w_z_ (n_words, K) float64, log_likelihood_ (the EM
-    history, one value per iteration, non-decreasing), n_iter_.
+    history, one value per iteration, non-decreasing), n_iter_. precision: the E-step's products
+    in "float32" or "float64" (keyplaces.topics.em).
     """
 
-    def __init__(self, n_topics: int, max_iter: int = 200, tol: float = 1e-6, seed: int = 0):
+    def __init__(self, n_topics: int, max_iter: int = 200, tol: float = 1e-6, precision: str = "float32",
+                 seed: int = 0):
         self.n_topics = n_topics
         self.max_iter = max_iter
         self.tol = tol
+        self.precision = precision
         self.seed = seed
 
     def fit(self, X, y=None) -> PLSI:
         """X: (n_docs, n_words) counts, sparse or dense."""
         X = as_counts(X)
         theta, phi = random_start(X, self.n_topics, np.random.default_rng(self.seed))
-        self.p_z_d_, self.p_w_z_, self.log_likelihood_, _ = run_em(X, theta, phi, self.max_iter, self.tol)
+        self.p_z_d_, self.p_w_z_, self.log_likelihood_, _ = run_em(
+            SparseCounts(X, np.dtype(self.precision)), theta, phi, self.max_iter, self.tol)
         self.n_iter_ = len(self.log_likelihood_)
         logger.debug("pLSI: %d docs, %d iterations, log-likelihood %.6g",
                      X.shape[0], self.n_iter_, self.log_likelihood_[-1] if self.log_likelihood_ else 0.0)
@@ -60,7 +65,8 @@ class PLSI:
         X = X[:, :n_words] if X.shape[1] > n_words else sp.csr_matrix(
             (X.data, X.indices, X.indptr), shape=(X.shape[0], n_words))
         theta = normalise_rows(np.zeros((X.shape[0], self.n_topics)))
-        theta, _, _, _ = run_em(X, theta, self.p_w_z_, max_iter, tol, fix_phi=True)
+        theta, _, _, _ = run_em(SparseCounts(X, np.dtype(self.precision)), theta, self.p_w_z_, max_iter, tol,
+                                fix_phi=True)
         return theta
 
     def score(self, X) -> float:
