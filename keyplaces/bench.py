@@ -54,7 +54,7 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 # Columns in table order; the timing ones differ between runs of the same job.
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
            "places_covered", "places", "ari", "nmi", "loops_accepted", "loops_rejected", "loop_precision",
-           "loop_recall", "pr_average_precision", "ate_odometry_m", "ate_optimised_m", "kitti_t_err_percent",
+           "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m", "ate_optimised_m", "kitti_t_err_percent",
            "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
 
@@ -187,7 +187,12 @@ def run_figures(report: dict | None, summary: dict) -> dict:
     truth = summary.get("ground_truth") or {}
     loops = summary.get("loops") or {}
     stages = summary.get("time_per_stage") or {}
+    # loop_precision / loop_recall as the run judges them (an accepted loop is false when its measured
+    # relative pose is wrong); revisit_* as `keyplaces eval` does (the two cameras within the revisit
+    # distance and angle), which also counts a correct loop between views a few metres apart as false.
     out = {"frames": frames, "loops_accepted": loops.get("accepted"), "loops_rejected": loops.get("rejected"),
+           "loop_precision": truth.get("loop_precision"),
+           "loop_recall": (truth.get("loop_recall") or {}).get("recall"),
            "ate_odometry_m": truth.get("ate_odometry_m"), "ate_optimised_m": truth.get("ate_optimised_m"),
            "map_memory_bytes": summary.get("map_memory_bytes"),
            "vocabulary_words": (summary.get("vocabulary") or {}).get("words"),
@@ -202,8 +207,8 @@ def run_figures(report: dict | None, summary: dict) -> dict:
             "rmse", out["ate_odometry_m"])
         out["kitti_t_err_percent"] = trajectory.get("kitti", {}).get("t_err_percent")
         pr = report.get("place_recognition") or {}
-        out["loop_precision"] = pr.get("accepted_precision")
-        out["loop_recall"] = pr.get("accepted_recall")
+        out["revisit_precision"] = pr.get("accepted_precision")
+        out["revisit_recall"] = pr.get("accepted_recall")
         out["pr_average_precision"] = (pr.get("curve") or {}).get("average_precision")
     return out
 
@@ -260,7 +265,8 @@ def _run_job(job: dict) -> list[dict]:
                **shared}
         if name == "fixed-interval":
             selected = fixed_interval_frames(n, len(ours))
-            for key in ("loops_accepted", "loops_rejected", "loop_precision", "loop_recall", "pr_average_precision"):
+            for key in ("loops_accepted", "loops_rejected", "loop_precision", "loop_recall", "revisit_precision",
+                        "revisit_recall", "pr_average_precision", "ate_optimised_m"):
                 row[key] = None  # the baseline only selects frames; no loop closure runs over them
             row["note"] = (note + "; " if note else "") + "selection metrics only, from the frames of ours"
             row["ari"] = row["nmi"] = None
@@ -395,6 +401,7 @@ def bench_table(rows: list[dict]):
     headers = [("sequence", "sequence"), ("configuration", "configuration"), ("key_places", "key-places"),
                ("kept_percent", "kept %"), ("coverage_percent", "coverage %"), ("places_covered", "places"),
                ("ari", "ARI"), ("nmi", "NMI"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
+               ("loop_recall", "loop rec"),
                ("pr_average_precision", "PR AP"), ("ate_optimised_m", "ATE opt m"),
                ("ate_odometry_m", "ATE odo m"), ("map_memory_bytes", "map MB"), ("ms_per_frame", "ms/frame")]
     for key, header in headers:
