@@ -101,7 +101,7 @@ class SparseCounts:
             return values
         out = values.astype(self.dtype)
         if self.dtype == np.float32:
-            out[out < _FLOAT32_PARAMETER_FLOOR] = 0.0
+            np.multiply(out, out >= _FLOAT32_PARAMETER_FLOOR, out=out)
         return out
 
     def ratio_matrix(self, ratio: np.ndarray) -> sp.csr_matrix:
@@ -198,7 +198,7 @@ def _flush_tiny(probabilities: np.ndarray) -> np.ndarray:
     """Probabilities below `_PARAMETER_FLOOR` set to 0, in place, so no product of two parameters
     is subnormal (EM's multiplicative updates drive unused p(w|z) towards 0, and arithmetic on
     subnormal floats is many times slower); they contribute nothing measurable to any q(d,w)."""
-    probabilities[probabilities < _PARAMETER_FLOOR] = 0.0
+    np.multiply(probabilities, probabilities >= _PARAMETER_FLOOR, out=probabilities)  # faster than a masked set
     return probabilities
 
 
@@ -214,10 +214,10 @@ def normalise_rows(counts: np.ndarray) -> np.ndarray:
 def normalise_columns(counts: np.ndarray) -> np.ndarray:
     """Columns scaled to sum to 1; an all-zero column stays zero (a topic with no mass).
     Entries below `_PARAMETER_FLOOR` become 0."""
-    totals = counts.sum(axis=0, keepdims=True)
-    out = np.zeros_like(counts)
-    np.divide(counts, totals, out=out, where=totals > 0)
-    return _flush_tiny(out)
+    totals = counts.sum(axis=0)
+    scale = np.zeros_like(totals)
+    np.divide(1.0, totals, out=scale, where=totals > 0)
+    return _flush_tiny(counts * scale)
 
 
 def converged(history: list[float], tol: float) -> bool:
