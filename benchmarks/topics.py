@@ -227,7 +227,7 @@ def main() -> None:
     print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
           f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
           f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
-          f"{config.fold_in_max_iter}; DBSCAN Eps {args.eps}, MinPts 5")
+          f"{config.fold_in_max_iter}; E-step products in {config.precision}; DBSCAN Eps {args.eps}, MinPts 5")
     header = ("K", "words", "nnz/doc", "init_ms", "init_iter", "fold_med_ms", "fold_max_ms", "win_iter_med",
               "places_med_ms", "places_max_ms", "ARI", "lda_init_ms", "lda_fold_med_ms", "lda_fold_max_ms", "lda_ARI")
     print(" ".join(f"{h:>15}" for h in header), flush=True)
