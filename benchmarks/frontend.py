@@ -3,9 +3,12 @@
 Prints, per sequence: median/mean ms per frame of the front end (process() only, image reading
 excluded), each step's share of the time, frames/s, peak resident memory, the final-position error
 as a share of the distance travelled, ATE after SE(3) (Sim(3) for mono) alignment, and for long
-runs the KITTI relative errors. Numbers are from one process on one core (OpenCV and OpenMP set to one thread); the machine may be
-shared, so beside wall-clock milliseconds the CPU milliseconds of the process are printed, which a
-loaded machine does not inflate as much.
+runs the KITTI relative errors; on the synthetic world, the share of feature-track observations
+within 2 px of the ground-truth correspondence (keyplaces.slam.track_agreement). Numbers are from
+one process on one core (OpenCV and OpenMP set to one thread); the machine may be shared, so
+beside wall-clock milliseconds the CPU milliseconds of the process are printed, which a loaded
+machine does not inflate as much. The synthetic run's peak memory includes the ground-truth depth
+maps held for scoring the open tracks.
 """
 
 from __future__ import annotations
@@ -27,16 +30,22 @@ cv2.setNumThreads(1)
 from keyplaces.datasets import open_sequence  # noqa: E402
 from keyplaces.evaluation import absolute_trajectory_error, kitti_odometry_error  # noqa: E402
 from keyplaces.slam import STEPS, FrontEndConfig, build_front_end  # noqa: E402
+from keyplaces.slam.track_agreement import TrackAgreement, score_tracks  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bool = False) -> dict:
+def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bool = False,
+        score_against_depth: bool = False) -> dict:
+    """score_against_depth: the sequence's frames carry ground-truth depth (the synthetic world); the
+    feature tracks are scored against it as they end (keyplaces.slam.track_agreement)."""
     front_end = build_front_end(config, seq.calibration, seed=0)
     per_frame, per_frame_cpu = [], []
     steps = {s: 0.0 for s in STEPS}
     read_s = 0.0
     keyframe_flags = []
+    agreement = TrackAgreement(tolerance_px=2.0)
+    depth: dict[int, np.ndarray] = {}
     for i in range(len(seq)):
         t0 = time.perf_counter()
         frame = seq[i]
@@ -48,7 +57,17 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
         keyframe_flags.append(out.is_keyframe)
         for s, v in out.timing_s.items():
             steps[s] += v
-    front_end.finish()
+        if score_against_depth:
+            depth[frame.index] = frame.depth_m
+            agreement = agreement + score_tracks(out.ended_tracks, depth, seq.gt_poses, seq.calibration.K)
+            # keep the depth of the frames an open track still starts at or observes after
+            landmarks = front_end.store.landmarks
+            oldest = min((landmarks[i].frames[0] for i in front_end.store.active), default=frame.index)
+            for index in [k for k in depth if k < oldest]:
+                del depth[index]
+    ended = front_end.finish()
+    if score_against_depth:
+        agreement = agreement + score_tracks(ended, depth, seq.gt_poses, seq.calibration.K)
     is_keyframe = np.array(keyframe_flags, dtype=bool)
     indices, poses, measured = front_end.trajectory()
     gt = seq.gt_poses[indices]
@@ -70,6 +89,9 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "path_m": path,
     }
+    if score_against_depth:
+        report["track_agreement_2px"] = agreement.fraction
+        report["track_agreement"] = agreement.summary()
     ok = measured
     if alignment == "se3":
         report["final_error_percent"] = float(100 * np.linalg.norm(poses[-1, :3, 3] - gt[-1, :3, 3]) / path)
@@ -113,10 +135,15 @@ def main() -> None:
     parser.add_argument("which", nargs="?", default="all", choices=["kitti06", "euroc", "kitti00", "synthetic", "all"])
     parser.add_argument("--synthetic-frames", type=int, default=None,
                         help="frames of the synthetic office route (default: two whole laps, 1,500+ frames)")
+    parser.add_argument("--track-anchor-px", type=float, default=None,
+                        help="end a track whose keypoint drifts this far from its first observation's ray "
+                             "(tracking.track_anchor_px; default: the config's)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     which = args.which
     config = FrontEndConfig()
+    if args.track_anchor_px is not None:
+        config = FrontEndConfig(tracking={"track_anchor_px": args.track_anchor_px})
     if which in ("kitti06", "all"):
         run("KITTI 06 stereo, full resolution", open_sequence(DATA / "kitti" / "sequences" / "06"), config, "se3")
     if which in ("euroc", "all"):
@@ -130,7 +157,8 @@ def main() -> None:
         # the issue's world, explicitly (the dataset's default is a quicker 320x240 at 2 m/s)
         world = SyntheticConfig(width=640, height=480, speed_m_s=1.0, laps=2, frames=args.synthetic_frames)
         seq = open_sequence("synthetic", format="synthetic", config=world)
-        run(f"synthetic world stereo 640x480, {len(seq)} frames", seq, config, "se3", kitti_metric=True)
+        run(f"synthetic world stereo 640x480, {len(seq)} frames", seq, config, "se3", kitti_metric=True,
+            score_against_depth=True)
 
 
 if __name__ == "__main__":

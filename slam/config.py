@@ -59,6 +59,13 @@ class TrackingConfig(StrictModel):
     max_alignment_px: float = Field(1.5, gt=0.0, description="an alignment moving a detection farther than this "
                                     "(times its scale) is not used")
     drop_misaligned: bool = Field(True, description="drop an association whose alignment failed")
+    track_anchor_px: float | None = Field(
+        None, gt=0.0, description="a tracked keypoint farther than this from where its track's first observation "
+        "puts the landmark (that ray at the landmark's depth, under the first frame's and this frame's poses) ends "
+        "the track there, though it still served the pose; None: no check. 1.5 lifts the synthetic world's track "
+        "agreement with ground truth from 89.5% to 97% (keyplaces.slam.track_agreement) and KITTI 06's final "
+        "error from 1.49% to 1.27%, but is off by default until the later stages are checked with it: it changes "
+        "the key-places of tests/test_map_state.py's short reference run (1 instead of 5, no loop)")
     track_max_gap: int = Field(2, ge=0, description="frames a landmark may go unseen before its track ends")
     min_track_length: int = Field(2, ge=1, description="shorter feature tracks are not handed on")
 

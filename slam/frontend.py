@@ -330,6 +330,17 @@ class FrontEnd:
         else:
             # The wider match set did not refine better: keep the RANSAC inliers of the first search.
             inlier_rows, inlier_kps = first_rows[estimate.inliers], first_kps[estimate.inliers]
+        # A track that has slid away from its first observation ends here (the keypoint is free to
+        # start a new landmark at the next keyframe) rather than carrying a wrong observation on.
+        ended_here: list[FeatureTrack] = []
+        if cfg.track_anchor_px is not None and len(inlier_kps):
+            far = self._anchor_drift_px(ids[inlier_rows], positions[inlier_rows], features.keypoints[inlier_kps],
+                                        invert(T_w_c)) > cfg.track_anchor_px
+            if far.any():
+                ended_here = self.store.end_tracks(ids[inlier_rows[far]].tolist(), cfg.min_track_length)
+                u_right[inlier_kps[far]] = np.nan
+                depth_m[inlier_kps[far]] = np.nan
+                inlier_rows, inlier_kps = inlier_rows[~far], inlier_kps[~far]
         t5 = time.process_time()
         timing["pose"] += t5 - t4
         landmark_ids = np.full(len(features), -1, np.int64)
@@ -355,7 +366,9 @@ class FrontEnd:
         if unknown.any():
             points_c[inlier_kps[unknown]] = transform(invert(T_w_c), positions[inlier_rows[unknown]]).astype(np.float32)
         if reason is None:
-            return self._output(frame, features, points_c, landmark_ids, T_w_c, "tracked", True, n_tracked=n_tracked)
+            out = self._output(frame, features, points_c, landmark_ids, T_w_c, "tracked", True, n_tracked=n_tracked)
+            out.ended_tracks.extend(ended_here)
+            return out
         log.debug("frame %d: keyframe (%s)", frame.index, reason)
         t6 = time.process_time()
         record = self._insert_keyframe(frame, features, u_right, points_c, landmark_ids, T_w_c, False, None)
@@ -364,8 +377,33 @@ class FrontEnd:
         self._adjust(record)
         timing["bundle_adjustment"] += time.process_time() - t7
         self._T_w_last = record.T_w_c
-        return self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "tracked", True,
-                            record, n_tracked)
+        out = self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "tracked", True,
+                           record, n_tracked)
+        out.ended_tracks.extend(ended_here)
+        return out
+
+    def _anchor_drift_px(self, landmark_ids: np.ndarray, points_w: np.ndarray, keypoints: np.ndarray,
+                         T_c_w: np.ndarray) -> np.ndarray:
+        """(M,) pixel distance from each keypoint (M, 2) to where its track's first observation
+        places its landmark in this frame: the first observation's ray, at the depth the landmark
+        (points_w (M, 3)) has in that first frame, under the current estimates of that frame's and
+        this frame's (T_c_w) poses. A track that slides over the surface (a patch followed as it is
+        magnified) drifts from its first ray even where the landmark, adjusted to the slid
+        observations, still reprojects well."""
+        landmarks = self.store.landmarks
+        first_frames = np.array([landmarks[i].frames[0] for i in landmark_ids.tolist()], np.int64)
+        first_keypoints = np.array([landmarks[i].keypoints[0] for i in landmark_ids.tolist()], np.float64)
+        anchored = np.empty_like(points_w)
+        K_inv = np.linalg.inv(self.K)
+        for f0 in np.unique(first_frames).tolist():
+            rows = np.flatnonzero(first_frames == f0)
+            kf_id, T_ref_c, _ = self._frame_refs[f0]
+            T_w_a = (self.keyframes[kf_id].T_w_c if kf_id is not None else np.eye(4)) @ T_ref_c
+            depth = transform(invert(T_w_a), points_w[rows])[:, 2:3]
+            rays = np.hstack([first_keypoints[rows], np.ones((len(rows), 1))]) @ K_inv.T
+            anchored[rows] = transform(T_w_a, rays * depth)
+        uv, z = project(anchored, T_c_w, self.K)
+        return np.where(z > 0, np.linalg.norm(uv - keypoints, axis=1), np.inf)
 
     def _align_to_previous(self, frame: Frame, features: Features, landmark_ids: np.ndarray,
                            kp_ids: np.ndarray) -> np.ndarray:

@@ -10,7 +10,8 @@ import pytest
 
 from keyplaces.evaluation import absolute_trajectory_error, kitti_odometry_error
 from keyplaces.slam import FrontEndConfig, build_front_end
-from keyplaces.types import Calibration, SensorKind
+from keyplaces.slam.track_agreement import score_tracks
+from keyplaces.types import Calibration, FeatureTrack, SensorKind
 
 
 @pytest.fixture(scope="module")
@@ -30,38 +31,62 @@ def stereo_run(synthetic_frames):
     return front_end, outputs
 
 
-def _reprojection_errors(tracks, frames, gt_poses, K) -> tuple[np.ndarray, np.ndarray]:
-    """For every later observation of every track: the pixel distance between the keypoint and where
-    the first observation's ground-truth 3D point (its depth and pose) projects in that frame, and the
-    apparent magnification of the point since the first observation (first depth / this depth)."""
-    errors, magnification = [], []
-    for track in tracks:
-        f0 = int(track.frames[0])
-        u, v = track.keypoints[0]
-        depth = frames[f0].depth_m[int(round(v)), int(round(u))]
-        if not depth > 0:
-            continue
-        p_c0 = np.array([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth])
-        p_w = gt_poses[f0][:3, :3] @ p_c0 + gt_poses[f0][:3, 3]
-        for f, kp in zip(track.frames[1:], track.keypoints[1:]):
-            T_c_w = np.linalg.inv(gt_poses[int(f)])
-            p = T_c_w[:3, :3] @ p_w + T_c_w[:3, 3]
-            uv = (K @ p)[:2] / p[2]
-            errors.append(np.linalg.norm(uv - kp))
-            magnification.append(depth / p[2])
-    return np.asarray(errors), np.asarray(magnification)
+def _ground_truth_track(frames, gt_poses, K, pixel, offset_px=(0.0, 0.0)) -> FeatureTrack:
+    """The true track of the surface point seen at `pixel` in frame 0 over the first 20 frames (its
+    ground-truth projections), every observation after the first moved by offset_px."""
+    f0 = frames[0]
+    z = float(f0.depth_m[pixel[1], pixel[0]])
+    p_w = gt_poses[0][:3, :3] @ (np.linalg.inv(K) @ np.array([pixel[0], pixel[1], 1.0]) * z) + gt_poses[0][:3, 3]
+    keypoints = []
+    for f in range(20):
+        p = np.linalg.inv(gt_poses[f])[:3] @ np.append(p_w, 1.0)
+        keypoints.append((K @ p)[:2] / p[2] + (np.asarray(offset_px) if f else 0.0))
+    return FeatureTrack(landmark_id=0, frames=np.arange(20), keypoints=np.asarray(keypoints, np.float32),
+                        descriptors=np.zeros((20, 32), np.uint8))
 
 
-def test_feature_tracks_agree_with_ground_truth_correspondences(synthetic_frames, stereo_run):
+def test_track_agreement_scores_true_and_shifted_tracks(synthetic_frames):
     seq, frames = synthetic_frames
-    front_end, outputs = stereo_run
+    depth = {f.index: f.depth_m for f in frames}
+    K = seq.calibration.K
+    pixel = (320, 300)
+    true = score_tracks([_ground_truth_track(frames, seq.gt_poses, K, pixel)], depth, seq.gt_poses, K)
+    assert true.n_observations == 19 and true.fraction == 1.0 and true.errors_px.max() < 0.05
+    shifted = score_tracks([_ground_truth_track(frames, seq.gt_poses, K, pixel, (1.5, 1.5))], depth, seq.gt_poses, K)
+    assert shifted.fraction == 0.0 and np.allclose(shifted.errors_px, np.hypot(1.5, 1.5), atol=0.05)
+    combined = true + shifted
+    assert combined.n_observations == 38 and combined.fraction == 0.5
+    # a first observation where nothing was rendered (depth 0) anchors nothing
+    blank = {i: np.zeros_like(d) for i, d in depth.items()}
+    none = score_tracks([_ground_truth_track(frames, seq.gt_poses, K, pixel)], blank, seq.gt_poses, K)
+    assert none.n_observations == 0 and none.unanchored_tracks == 1
+
+
+def _agreement(synthetic_frames, config: FrontEndConfig):
+    seq, frames = synthetic_frames
+    front_end = build_front_end(config, seq.calibration, seed=0)
+    outputs = [front_end.process(f) for f in frames]
     tracks = [t for o in outputs for t in o.ended_tracks] + front_end.finish()
-    errors, magnification = _reprojection_errors(tracks, frames, seq.gt_poses, seq.calibration.K)
-    assert len(errors) > 5000
-    # A re-detected corner is localised to about a pixel at the scale it was first seen: walking towards
-    # a wall magnifies it, so the tolerance is 2 px at the first observation's scale.
-    within = float(np.mean(errors <= 2.0 * np.maximum(magnification, 1.0)))
-    assert within >= 0.95, f"{100 * within:.1f}% of {len(errors)} track observations within 2 px"
+    depth = {f.index: f.depth_m for f in frames}
+    return score_tracks(tracks, depth, seq.gt_poses, seq.calibration.K, tolerance_px=2.0)
+
+
+def test_feature_tracks_agree_with_ground_truth_correspondences(synthetic_frames):
+    # tracks ended where they drift from their first observation's ray (tracking.track_anchor_px; off by
+    # default, see its description)
+    agreement = _agreement(synthetic_frames, FrontEndConfig(tracking={"track_anchor_px": 1.5}))
+    assert agreement.n_observations > 5000 and agreement.unanchored_tracks == 0
+    # issue 4: at least 95% of the track observations within a flat 2 px of the true correspondence
+    assert agreement.fraction >= 0.95, agreement.summary()
+
+
+def test_ungated_tracks_drift_as_the_camera_approaches(synthetic_frames):
+    # without that check, tracks followed frame to frame slide as their patch is magnified: the misses
+    # are where the camera came closer
+    agreement = _agreement(synthetic_frames, FrontEndConfig())
+    misses = ~agreement.agrees
+    assert agreement.fraction >= 0.85, agreement.summary()
+    assert misses[agreement.magnification > 1.25].mean() > 3 * misses[agreement.magnification <= 1.1].mean()
 
 
 def test_synthetic_stereo_short_route_relative_error(synthetic_frames, stereo_run):
