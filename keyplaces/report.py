@@ -259,10 +259,14 @@ def summary_rows(summary: dict, evaluation: dict | None) -> list[list]:
         rows.append([f"ATE rmse {name} (m)", result["ate_m"]["rmse"]])
         rows.append([f"RPE trans rmse {name} (m)", result["rpe"]["translation_m"]["rmse"]])
         rows.append([f"KITTI t_err {name} (%)", result.get("kitti", {}).get("t_err_percent")])
+    if truth.get("loop_precision") is not None:
+        recall = (truth.get("loop_recall") or {}).get("recall")
+        rows.append(["loop precision / recall (measured pose vs ground truth)",
+                     f"{_fmt(truth['loop_precision'])} / {_fmt(recall)}"])
     pr = (evaluation or {}).get("place_recognition") or {}
     if pr:
-        rows.append(["accepted loop precision / recall", f"{_fmt(pr.get('accepted_precision'))} / "
-                                                        f"{_fmt(pr.get('accepted_recall'))}"])
+        rows.append(["loop precision / recall (cameras within the revisit thresholds)",
+                     f"{_fmt(pr.get('accepted_precision'))} / {_fmt(pr.get('accepted_recall'))}"])
     return rows
 
 

@@ -85,7 +85,7 @@ def test_report_embeds_every_figure_and_the_papers_tables_beside_ours(tmp_path):
     assert table_two["Level 7 (paper)"] == ["6.74", "11.65"] and table_two["New College (paper)"] == ["8.58", "11.22"]
     # the made-up summary has stage times but no topics stage: no figures rather than made-up ones
     assert table_two["two-laps (ours, window None, fold-in None)"] == ["-", "-"]
-    assert summary["accepted loop precision / recall"] == ["0.6667 / 0.6667"]
+    assert summary["loop precision / recall (cameras within the revisit thresholds)"] == ["0.6667 / 0.6667"]
     assert summary["frames"] == ["200"] and float(summary["ATE rmse trajectory (m)"][0]) < 1e-6
     assert "http" not in path.read_text().replace("http-equiv", "")
 
