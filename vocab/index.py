@@ -24,7 +24,7 @@ import numpy as np
 
 from keyplaces.vocab.projection import Projection
 
-_ROW_CHUNK = 2048
+_BLOCK_ELEMENTS = 1 << 18  # distances per block of rows: 1 MB of float32
 
 
 def match_limits(
@@ -102,32 +102,44 @@ class ForestIndex:
         """The words each feature visits, for features z (N, d) float32.
 
         Returns (nearest root's word (N,) int64, and for the features that visit several words,
-        (V,) int64 feature and word of every visit, grouped by feature).
+        (V,) int64 feature and word of every visit, grouped by feature, words increasing unless
+        more than max_visited_words were within the ratio, then nearest first).
+
+        The (N, W) distances are made by blocks of rows into one scratch buffer that stays in
+        cache (a fresh (N, W) array per frame costs its page faults), and each block is read twice:
+        its row minima, then the roots within the ratio of them (the nearest root is among those).
         """
-        nearest = np.empty(len(z), np.int64)
-        features, words = [], []
-        augmented = np.empty((min(len(z), _ROW_CHUNK), z.shape[1] + 1), np.float32)
+        n, n_words = len(z), self.n_words
+        nearest = np.empty(n, np.int64)
+        rows_per_block = max(1, min(n, _BLOCK_ELEMENTS // max(n_words, 1)))
+        scratch = np.empty((rows_per_block, n_words), np.float32)
+        augmented = np.empty((rows_per_block, z.shape[1] + 1), np.float32)
         augmented[:, -1] = 1.0
-        for start in range(0, len(z), _ROW_CHUNK):
-            block = z[start : start + _ROW_CHUNK]
-            rows = np.arange(len(block))
-            augmented[: len(block), :-1] = block
-            sq = augmented[: len(block)] @ self.root_affine
-            best = sq.argmin(axis=1)
-            nearest[start : start + len(block)] = best
+        feature_sq = np.einsum("ij,ij->i", z, z)
+        features, words = [], []
+        for start in range(0, n, rows_per_block):
+            block_rows = min(rows_per_block, n - start)
+            augmented[:block_rows, :-1] = z[start : start + block_rows]
+            sq = np.matmul(augmented[:block_rows], self.root_affine, out=scratch[:block_rows])
             if self.max_visited == 1:
+                nearest[start : start + block_rows] = sq.argmin(axis=1)
                 continue
-            feature_sq = np.einsum("ij,ij->i", block, block)
-            limit = self.visit_sq_ratio * (sq[rows, best] + feature_sq) - feature_sq + 1e-6
-            flat = np.flatnonzero(sq <= limit[:, None])
-            row_of, word_of = np.divmod(flat, sq.shape[1])
-            per_row = np.bincount(row_of, minlength=len(block))
+            row_min = sq.min(axis=1)
+            block_sq = feature_sq[start : start + block_rows]
+            # Clamped to the minimum: rounding must never leave a row without its nearest root.
+            limit = np.maximum(self.visit_sq_ratio * (row_min + block_sq) - block_sq + 1e-6, row_min)
+            row_of, word_of = np.divmod(np.flatnonzero(sq <= limit[:, None]), n_words)
+            per_row = np.bincount(row_of, minlength=block_rows)
             several = per_row[row_of] > 1
+            # The nearest root of a row is its first candidate at the row minimum (argmin's choice).
+            at_min = np.flatnonzero(sq[row_of, word_of] <= row_min[row_of])
+            first_at_min = at_min[np.r_[True, row_of[at_min[1:]] != row_of[at_min[:-1]]]]
+            nearest[start + row_of[first_at_min]] = word_of[first_at_min]
             row_of, word_of = row_of[several], word_of[several]
-            if per_row.max() > self.max_visited:  # more roots within the ratio than may be visited: the nearest
+            if len(row_of) and per_row.max() > self.max_visited:  # more roots within the ratio than may be visited
                 order = np.lexsort((sq[row_of, word_of], row_of))
                 row_of, word_of = row_of[order], word_of[order]
-                visits = np.bincount(row_of, minlength=len(block))
+                visits = np.bincount(row_of, minlength=block_rows)
                 rank = np.arange(len(row_of)) - (np.cumsum(visits) - visits)[row_of]
                 keep = rank < self.max_visited
                 row_of, word_of = row_of[keep], word_of[keep]
@@ -152,9 +164,7 @@ class ForestIndex:
         z = self.projection(vectors)
         words, feature_of_visit, word_of_visit = self._visits(z)
         leaves = self.word_leaf_start[words]
-        if len(feature_of_visit):
-            order = np.argsort(feature_of_visit, kind="stable")
-            feature_of_visit, word_of_visit = feature_of_visit[order], word_of_visit[order]
+        if len(feature_of_visit):  # grouped by feature (`_visits`)
             counts = self.word_leaf_count[word_of_visit]
             n_pairs = int(counts.sum())
             pair_feature = np.repeat(feature_of_visit, counts)

@@ -96,20 +96,45 @@ def nearest_among(points: np.ndarray, rows: np.ndarray, n_neighbours: int, alive
         return rows[:, None].copy()
     cand_points = np.asarray(points[candidates], dtype=np.float32)
     cand_sq = np.einsum("ij,ij->i", cand_points, cand_points)
+    minus_twice_cand = np.ascontiguousarray(-2.0 * cand_points.T)  # exact: a power of two
     position = np.full(len(points), -1, np.int64)
     position[candidates] = np.arange(len(candidates))
     out = np.empty((len(rows), k + 1), np.int64)
-    block_rows = max(1, (1 << 22) // max(len(candidates), 1))
+    block_rows = max(1, min(len(rows), (1 << 20) // max(len(candidates), 1)))
+    scratch = np.empty((block_rows, len(candidates)), np.float32)
     for start in range(0, len(rows), block_rows):
         chunk = rows[start : start + block_rows]
         query = np.asarray(points[chunk], dtype=np.float32)
-        sq = cand_sq - 2.0 * (query @ cand_points.T)
+        sq = np.matmul(query, minus_twice_cand, out=scratch[: len(chunk)])
+        sq += cand_sq
         sq[np.arange(len(chunk)), position[chunk]] = np.inf  # rows are alive: never their own neighbour
-        part = np.argpartition(sq, k - 1, axis=1)[:, :k]
-        order = np.lexsort((part, np.take_along_axis(sq, part, axis=1)), axis=1)
         out[start : start + len(chunk), 0] = chunk
-        out[start : start + len(chunk), 1:] = candidates[np.take_along_axis(part, order, axis=1)]
+        out[start : start + len(chunk), 1:] = candidates[smallest_per_row(sq, k)]
     return out
+
+
+_SAMPLED_COLUMNS = 1024
+
+
+def smallest_per_row(values: np.ndarray, k: int) -> np.ndarray:
+    """(R, k) int64 columns of the k smallest values of each row of values (R, C), by value then column.
+
+    Rows must have at least k finite values. For wide rows, the k-th smallest of a sample of about
+    1,024 evenly spaced columns bounds the row's k-th smallest from above, so only the values under
+    that bound (about k C / 1024 per row) are sorted, instead of partitioning all C of them.
+    """
+    n_rows, n_cols = values.shape
+    stride = n_cols // _SAMPLED_COLUMNS
+    if stride < 2 or n_cols // stride <= 2 * k:
+        part = np.argpartition(values, k - 1, axis=1)[:, :k]
+        order = np.lexsort((part, np.take_along_axis(values, part, axis=1)), axis=1)
+        return np.take_along_axis(part, order, axis=1)
+    bound = np.partition(values[:, ::stride], k - 1, axis=1)[:, k - 1]
+    row_of, col_of = np.divmod(np.flatnonzero(values <= bound[:, None]), n_cols)
+    order = np.lexsort((col_of, values[row_of, col_of], row_of))
+    col_of = col_of[order]
+    count = np.bincount(row_of, minlength=n_rows)  # at least k in every row: the sample's k smallest
+    return col_of[(np.cumsum(count) - count)[:, None] + np.arange(k)]
 
 
 def nearest_words(points: np.ndarray, n_neighbours: int) -> np.ndarray:
@@ -156,6 +181,45 @@ def local_scatter(
     )
 
 
+_PAIR_BLOCK = 4096  # pairs per block of (P, D) temporaries: a few MB, not P x D at once
+
+
+def ward_cost_of_pairs(n: np.ndarray, mean: np.ndarray, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """(P,) float64 Ward costs of the cluster pairs (first[i], second[i]); n (K,), mean (K, D). By blocks of pairs."""
+    out = np.empty(len(first))
+    for start in range(0, len(first), _PAIR_BLOCK):
+        a, b = first[start : start + _PAIR_BLOCK], second[start : start + _PAIR_BLOCK]
+        out[start : start + len(a)] = ward_cost(n[a], mean[a], n[b], mean[b])
+    return out
+
+
+def projected_cost_bound(n: np.ndarray, points: np.ndarray, first: np.ndarray, second: np.ndarray,
+                         margin: float) -> np.ndarray:
+    """(P,) float64 lower bounds of the pairs' Ward costs from their projected points (K, d).
+
+    A projection onto orthonormal axes shortens every distance, so n_a n_b / (n_a + n_b) times
+    the projected squared distance is at most the Ward cost; `margin` (a distance) absorbs the
+    rounding of float32 projected points.
+    """
+    diff = points[first] - points[second]
+    gap = np.maximum(np.sqrt(np.einsum("pd,pd->p", diff, diff)) - margin, 0.0)
+    n_a, n_b = n[first], n[second]
+    return n_a * n_b / (n_a + n_b) * gap**2
+
+
+def projection_rounding(mean: np.ndarray, points: np.ndarray) -> float:
+    """A distance that exceeds twice the rounding of float32 projected points of means (K, D) in d dims.
+
+    A float32 product of D terms errs by at most about D 2^-24 |x| |axis| per axis (|axis| = 1), for
+    the point and for the projection's centre alike (the mean of vectors like these, so within the
+    largest norm); times sqrt(d) axes, twice, with a factor 4 to spare.
+    """
+    if len(mean) == 0:
+        return 0.0
+    largest = float(np.sqrt(np.max(np.einsum("kd,kd->k", mean, mean))))
+    return 16.0 * (mean.shape[1] + 2) * 2.0**-24 * np.sqrt(points.shape[1]) * largest
+
+
 def agglomerate(
     words: ClusterStats,
     criterion: FisherCriterion,
@@ -182,8 +246,12 @@ def agglomerate(
     `words` are the current clusters (the global criterion must already describe exactly them; it
     is kept exact through every merge); the returned stats keep the row of every input word, rows of
     words merged away are stale and must be dropped through `parent` (a word that survives has
-    parent[i] == i). `project` maps (K, D) means to (K, d) points for the neighbour search (an
-    affine map: merged points are the count-weighted means of the pair's points).
+    parent[i] == i). `project` maps (K, D) means to (K, d) points for the neighbour search: an
+    affine map (merged points are the count-weighted means of the pair's points) onto orthonormal
+    axes (a PCA projection, or the identity), so that projected distances bound the Ward costs from
+    below and the pairs beyond the noise bound are dropped before their full-dimensional cost is
+    computed (`projected_cost_bound`). Only the pairs within the noise bound need their
+    neighbourhood's local Q, so only their words' nearest words are searched.
     on_merge(a, b, q_before, q_after), when given, sees each accepted merge with its local Q values.
     """
     n = words.n.astype(np.int64).copy()
@@ -191,6 +259,7 @@ def agglomerate(
     m2 = words.m2.copy()
     m2_trace = m2.sum(axis=1)
     points = np.array(project(mean), dtype=np.float64)  # a copy: project may return its input
+    bound_margin = projection_rounding(mean, points)
     noise = m2_trace.copy() if noise is None else np.asarray(noise, dtype=np.float64).copy()
     leaves = np.ones(len(n)) if leaves is None else np.asarray(leaves, dtype=np.float64).copy()
     parent = np.arange(len(n))
@@ -204,21 +273,30 @@ def agglomerate(
         nearest = np.full((len(n), n_neighbours + 1), -1, np.int64)
         rows = nearest_among(points, act, n_neighbours, alive)
         nearest[act, : rows.shape[1]] = rows
-        others = np.setdiff1d(rows[:, 1:].ravel(), np.r_[act, -1])
-        more = nearest_among(points, others, n_neighbours, alive)
-        nearest[others, : more.shape[1]] = more
         pairs = _pairs_of(rows, len(n))
         if len(pairs) == 0:
             break
+        # The noise bound first: it needs no neighbourhood, and few pairs pass it.
         first, second = pairs[:, 0], pairs[:, 1]
-        costs = ward_cost(n[first], mean[first], n[second], mean[second])
-        local = local_scatter(pairs, nearest, n, mean, m2_trace)
+        noise_dof = np.maximum(n[first] + n[second] - leaves[first] - leaves[second], 1)
+        cost_limit = max_noise_ratio * ((noise[first] + noise[second]) / noise_dof)
+        near = np.flatnonzero(projected_cost_bound(n, points, first, second, bound_margin) <= cost_limit)
+        costs = ward_cost_of_pairs(n, mean, first[near], second[near])
+        candidates = near[costs <= cost_limit[near]]
+        costs = costs[costs <= cost_limit[near]]
+        if len(candidates) == 0:
+            break
+        first, second = first[candidates], second[candidates]
+        # Neighbourhoods of the candidates' words that were not active (the neighbours' own nearest words).
+        ends = np.unique(np.r_[first, second])
+        missing = ends[nearest[ends, 0] < 0]
+        if len(missing):
+            more = nearest_among(points, missing, n_neighbours, alive)
+            nearest[missing, : more.shape[1]] = more
+        local = local_scatter(pairs[candidates], nearest, n, mean, m2_trace)
         q_now, q_merged = local.q(), local.q_after_merge(costs)
         gains = q_merged - q_now
-        noise_dof = np.maximum(n[first] + n[second] - leaves[first] - leaves[second], 1)
-        noise_var = (noise[first] + noise[second]) / noise_dof
-        within_noise = costs <= max_noise_ratio * noise_var
-        accepted = np.flatnonzero((gains > 0.0) & within_noise)
+        accepted = np.flatnonzero(gains > 0.0)
         order = accepted[np.lexsort((second[accepted], first[accepted], costs[accepted]))]
         touched = np.zeros(len(n), dtype=bool)
         chosen = []
