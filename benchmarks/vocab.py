@@ -47,7 +47,7 @@ def run_ovv(sequence, seed: int = 0) -> dict:
     front = build_front_end(FrontEndConfig(), sequence.calibration, seed)
     vocab = build_vocabulary(VocabularyConfig(gamma_transitions=True), "orb", seed)
     merges_only = build_vocabulary(VocabularyConfig(gamma_transitions=False), "orb", seed)
-    merge_updates, merge_bags = {}, []
+    merge_updates, merge_bags, merge_update_cpu = {}, [], []
     updates, bags, descriptors, update_log = {}, [], [], []
     index_ms, index_cpu_ms, n_features, words, leaves, memory, poses = [], [], [], [], [], [], []
     front_s = 0.0
@@ -73,10 +73,12 @@ def run_ovv(sequence, seed: int = 0) -> dict:
             index_cpu_ms.append(cpu * 1e3)
             n_features.append(len(odometry.descriptors))
         bags.append((bag, vocab.version))
+        before, c0 = merges_only.version, time.process_time()
         merges_only.add_tracks(odometry.ended_tracks)
-        if merges_only.last_update_ is not None:
-            merge_updates[merges_only.version] = merges_only.last_update_
         merge_bags.append((merges_only.index_frame(odometry.descriptors)[0], merges_only.version))
+        if merges_only.version != before:
+            merge_update_cpu.append(time.process_time() - c0)
+            merge_updates[merges_only.version] = merges_only.last_update_
         descriptors.append(odometry.descriptors)
         words.append(vocab.n_words)
         leaves.append(vocab.n_leaves)
@@ -90,7 +92,8 @@ def run_ovv(sequence, seed: int = 0) -> dict:
         "vocab": vocab, "bags": stack_bags(mapped, vocab.n_words), "descriptors": descriptors,
         "merge_only_bags": stack_bags(merge_mapped, merges_only.n_words),
         "index_ms": np.array(index_ms), "index_cpu_ms": np.array(index_cpu_ms), "n_features": np.array(n_features),
-        "updates": update_log, "words": np.array(words), "leaves": np.array(leaves), "memory": np.array(memory),
+        "updates": update_log, "merge_only_update_cpu": np.array(merge_update_cpu), "words": np.array(words),
+        "leaves": np.array(leaves), "memory": np.array(memory),
         "match_rate": vocab.match_rate_history, "poses": np.stack(poses), "front_s": front_s,
     }
 
@@ -110,6 +113,14 @@ def report_run(name: str, run: dict) -> None:
     print(f"updates: {len(run['updates'])} (frame, tracks added, words after, wall and CPU seconds):")
     for frame, tracks, n_words, seconds, cpu_seconds in run["updates"]:
         print(f"  frame {frame:5d}  +{tracks:5d} tracks  {n_words:6d} words  {seconds:.3f} s wall  {cpu_seconds:.3f} s CPU")
+    cpu_s = np.array([u[4] for u in run["updates"]])
+    if len(cpu_s):
+        print(f"update CPU seconds (Γ with the moved shares): median {np.median(cpu_s):.3f}, p90 "
+              f"{np.percentile(cpu_s, 90):.3f}, max {cpu_s.max():.3f}")
+    merge_only = run["merge_only_update_cpu"]
+    if len(merge_only):
+        print(f"update CPU seconds (merge-only Γ, the default; frame's indexing included): median "
+              f"{np.median(merge_only):.3f}, p90 {np.percentile(merge_only, 90):.3f}, max {merge_only.max():.3f}")
     v = run["vocab"]
     print(f"final: {v.n_words} words, {v.n_leaves} leaves, version {v.version}, {v.memory_bytes() / 1e6:.2f} MB "
           f"({v.memory_bytes()} bytes), {v.n_pending_tracks} tracks gathered since the last update")

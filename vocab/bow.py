@@ -19,7 +19,7 @@ def counts_vector(word_ids: np.ndarray, n_words: int) -> sp.csr_matrix:
     word_ids = word_ids[word_ids >= 0]
     counts = np.bincount(word_ids, minlength=n_words).astype(np.float64)
     cols = np.flatnonzero(counts)
-    return sp.csr_matrix((counts[cols], (np.zeros(len(cols), np.int64), cols)), shape=(1, n_words))
+    return sp.csr_matrix((counts[cols], cols, np.array([0, len(cols)])), shape=(1, n_words))
 
 
 def stack_bags(bags: Iterable[sp.spmatrix], n_words: int | None = None) -> sp.csr_matrix:

@@ -51,6 +51,18 @@ class ClusterStats:
     def take(self, index: np.ndarray) -> ClusterStats:
         return ClusterStats(self.n[index], self.mean[index], self.m2[index])
 
+    def take_concat(self, keep: np.ndarray, other: ClusterStats) -> ClusterStats:
+        """self.take(keep).concat(other) for keep (K,) bool, in one copy of each array."""
+        n_kept = int(np.count_nonzero(keep))
+
+        def joined(mine: np.ndarray, theirs: np.ndarray) -> np.ndarray:
+            out = np.empty((n_kept + len(theirs),) + mine.shape[1:], np.result_type(mine, theirs))
+            np.compress(keep, mine, axis=0, out=out[:n_kept])
+            out[n_kept:] = theirs
+            return out
+
+        return ClusterStats(joined(self.n, other.n), joined(self.mean, other.mean), joined(self.m2, other.m2))
+
     def concat(self, other: ClusterStats) -> ClusterStats:
         return ClusterStats(
             np.concatenate([self.n, other.n]),

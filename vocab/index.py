@@ -171,7 +171,7 @@ class ForestIndex:
             first_pair = np.cumsum(counts) - counts
             pair_leaf = np.repeat(self.word_leaf_start[word_of_visit] - first_pair, counts) + np.arange(n_pairs)
             dist = self.leaf_sqnorm[pair_leaf] - 2.0 * np.einsum(
-                "ij,ij->i", z[pair_feature], self.leaf_points[pair_leaf]
+                "ij,ij->i", np.take(z, pair_feature, axis=0), np.take(self.leaf_points, pair_leaf, axis=0)
             )
             # Pairs are grouped by feature: a segmented argmin.
             starts = np.flatnonzero(np.r_[True, pair_feature[1:] != pair_feature[:-1]])

@@ -200,7 +200,7 @@ class OnlineVocabulary:
         for w in np.flatnonzero(pruned):
             self.criterion_.remove(self.words_.n[w], self.words_.mean[w], self.words_.m2[w].sum())
         kept = np.flatnonzero(~pruned)
-        working = self.words_.take(kept).concat(new)
+        working = self.words_.take_concat(~pruned, new)
         self.criterion_.add(new.n, new.mean, new.m2.sum(axis=1))
         old_noise = np.bincount(self.leaf_word_, weights=self.leaves_.m2.sum(axis=1), minlength=n_old)
         old_leaves = np.bincount(self.leaf_word_, minlength=n_old).astype(np.float64)
@@ -218,7 +218,7 @@ class OnlineVocabulary:
         old_to_working[kept] = np.arange(len(kept))
         keep_leaf = ~pruned[self.leaf_word_] if n_old else np.zeros(0, bool)
         self.version_ += 1
-        self.leaves_ = self.leaves_.take(keep_leaf).concat(new)
+        self.leaves_ = self.leaves_.take_concat(keep_leaf, new)
         self.leaf_word_ = np.concatenate(
             [new_id[old_to_working[self.leaf_word_[keep_leaf]]], new_id[len(kept) + np.arange(len(new))]]
         )
