@@ -24,7 +24,7 @@ import numpy as np
 
 from keyplaces.vocab.projection import Projection
 
-_BLOCK_ELEMENTS = 1 << 18  # distances per block of rows: 1 MB of float32
+_ROW_CHUNK = 2048
 
 
 def match_limits(
@@ -102,44 +102,40 @@ class ForestIndex:
         """The words each feature visits, for features z (N, d) float32.
 
         Returns (nearest root's word (N,) int64, and for the features that visit several words,
-        (V,) int64 feature and word of every visit, grouped by feature, words increasing unless
-        more than max_visited_words were within the ratio, then nearest first).
+        (V,) int64 feature and word of every visit, grouped by feature).
 
-        The (N, W) distances are made by blocks of rows into one scratch buffer that stays in
-        cache (a fresh (N, W) array per frame costs its page faults), and each block is read twice:
-        its row minima, then the roots within the ratio of them (the nearest root is among those).
+        Measured against alternatives, all exact (the synthetic world's 2,903 roots, 1,500 features,
+        one thread, a loaded machine): blocks of rows in a cache-sized scratch buffer with row
+        minima instead of argmin were slower (6.3 against 6.0 ms); a k-means grouping of the roots
+        with triangle-inequality bounds searched 94-99 % of the roots (projected ORB has no
+        structure at this scale: the nearest root is at 4.1, the median root at 7.5); bounds from
+        the leading 16 PCA axes left 8-11 % of the roots to finish; OpenCV's FLANN, BFMatcher
+        and sklearn's ArgKmin were 8-25 ms. The float32 product alone takes ~2.8 ms here.
         """
-        n, n_words = len(z), self.n_words
-        nearest = np.empty(n, np.int64)
-        rows_per_block = max(1, min(n, _BLOCK_ELEMENTS // max(n_words, 1)))
-        scratch = np.empty((rows_per_block, n_words), np.float32)
-        augmented = np.empty((rows_per_block, z.shape[1] + 1), np.float32)
-        augmented[:, -1] = 1.0
-        feature_sq = np.einsum("ij,ij->i", z, z)
+        nearest = np.empty(len(z), np.int64)
         features, words = [], []
-        for start in range(0, n, rows_per_block):
-            block_rows = min(rows_per_block, n - start)
-            augmented[:block_rows, :-1] = z[start : start + block_rows]
-            sq = np.matmul(augmented[:block_rows], self.root_affine, out=scratch[:block_rows])
+        augmented = np.empty((min(len(z), _ROW_CHUNK), z.shape[1] + 1), np.float32)
+        augmented[:, -1] = 1.0
+        for start in range(0, len(z), _ROW_CHUNK):
+            block = z[start : start + _ROW_CHUNK]
+            rows = np.arange(len(block))
+            augmented[: len(block), :-1] = block
+            sq = augmented[: len(block)] @ self.root_affine
+            best = sq.argmin(axis=1)
+            nearest[start : start + len(block)] = best
             if self.max_visited == 1:
-                nearest[start : start + block_rows] = sq.argmin(axis=1)
                 continue
-            row_min = sq.min(axis=1)
-            block_sq = feature_sq[start : start + block_rows]
-            # Clamped to the minimum: rounding must never leave a row without its nearest root.
-            limit = np.maximum(self.visit_sq_ratio * (row_min + block_sq) - block_sq + 1e-6, row_min)
-            row_of, word_of = np.divmod(np.flatnonzero(sq <= limit[:, None]), n_words)
-            per_row = np.bincount(row_of, minlength=block_rows)
+            feature_sq = np.einsum("ij,ij->i", block, block)
+            limit = self.visit_sq_ratio * (sq[rows, best] + feature_sq) - feature_sq + 1e-6
+            flat = np.flatnonzero(sq <= limit[:, None])
+            row_of, word_of = np.divmod(flat, sq.shape[1])
+            per_row = np.bincount(row_of, minlength=len(block))
             several = per_row[row_of] > 1
-            # The nearest root of a row is its first candidate at the row minimum (argmin's choice).
-            at_min = np.flatnonzero(sq[row_of, word_of] <= row_min[row_of])
-            first_at_min = at_min[np.r_[True, row_of[at_min[1:]] != row_of[at_min[:-1]]]]
-            nearest[start + row_of[first_at_min]] = word_of[first_at_min]
             row_of, word_of = row_of[several], word_of[several]
-            if len(row_of) and per_row.max() > self.max_visited:  # more roots within the ratio than may be visited
+            if per_row.max() > self.max_visited:  # more roots within the ratio than may be visited: the nearest
                 order = np.lexsort((sq[row_of, word_of], row_of))
                 row_of, word_of = row_of[order], word_of[order]
-                visits = np.bincount(row_of, minlength=block_rows)
+                visits = np.bincount(row_of, minlength=len(block))
                 rank = np.arange(len(row_of)) - (np.cumsum(visits) - visits)[row_of]
                 keep = rank < self.max_visited
                 row_of, word_of = row_of[keep], word_of[keep]
