@@ -14,8 +14,11 @@ one thread): a cKDTree over the roots in 12 dims took 16 ms per frame, one over 
 dozen per feature), so the cost grows with the number of words, not of leaves.
 
 The three-sigma match rule is evaluated in the projected space too (see `match_limits`).
-Measured: 1.5 ms CPU per 1,500-feature KITTI frame when every feature visits one word, 3.6 ms
-with the default ratio 1.05 (40 % of the features visit 2-3 words), on a loaded machine.
+Measured (CPU, one thread, 1,500-feature frames, a loaded machine): on KITTI 06 (283 words,
+2,396 leaves) 2.8 ms median replaying its frames, 4.2 ms inside benchmarks/vocab.py, where the
+front end runs between frames and the caches are cold; on the synthetic world (2,903 words) 8-9
+and 10.9 ms: the (N, W) float32 product alone takes ~2.8 ms there, so the 3 ms of issue 5 is
+out of reach of an exact search over that many roots (see `ForestIndex._visits`).
 """
 
 from __future__ import annotations
