@@ -503,9 +503,10 @@ class FrontEnd:
     def _slim(record: KeyframeRecord) -> None:
         """A keyframe that left the adjustment window keeps its pose, link and landmark ids (the
         covisibility evidence) but not its features: nothing reads them again (loop closure keeps
-        its own copy), and keeping them made memory grow by ~90 kB per keyframe."""
+        its own copy), and keeping them made memory grow by ~90 kB per keyframe. The empty arrays
+        are new ones: an empty slice would be a view that keeps the whole frame's array alive."""
         record.keypoints = np.zeros((0, 2), np.float32)
-        record.descriptors = record.descriptors[:0]
+        record.descriptors = np.empty((0, *record.descriptors.shape[1:]), record.descriptors.dtype)
         record.points_c = np.zeros((0, 3), np.float32)
         record.u_right = np.zeros(0, np.float32)
         record.scales = np.zeros(0, np.float32)
