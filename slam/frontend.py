@@ -501,10 +501,12 @@ class FrontEnd:
 
     @staticmethod
     def _slim(record: KeyframeRecord) -> None:
-        """A keyframe that left the adjustment window keeps its pose, link and landmark ids (the
-        covisibility evidence) but not its features: nothing reads them again (loop closure keeps
-        its own copy), and keeping them made memory grow by ~90 kB per keyframe. The empty arrays
-        are new ones: an empty slice would be a view that keeps the whole frame's array alive."""
+        """A keyframe that left the adjustment window keeps its pose, link and the ids of the
+        landmarks it observed (the covisibility evidence) but not its features: nothing reads them
+        again (loop closure keeps its own copy), and keeping them made memory grow by ~90 kB per
+        keyframe. The empty arrays are new ones: an empty slice would be a view that keeps the whole
+        frame's array alive."""
+        record.landmark_ids = record.landmark_ids[record.landmark_ids >= 0]
         record.keypoints = np.zeros((0, 2), np.float32)
         record.descriptors = np.empty((0, *record.descriptors.shape[1:]), record.descriptors.dtype)
         record.points_c = np.zeros((0, 3), np.float32)

@@ -56,8 +56,8 @@ class KeyframeRecord:
     after each bundle adjustment). keypoints (N, 2) float32, descriptors (N, D), points_c (N, 3)
     float32 camera-frame points (NaN unknown), landmark_ids (N,) int64 (-1 none), u_right (N,)
     float32 (NaN none), scales (N,) float32 keypoint octave scales. Once the keyframe has left the
-    bundle-adjustment window, only landmark_ids keeps its N rows: the other per-keypoint arrays
-    are emptied (0 rows).
+    bundle-adjustment window, landmark_ids keeps only the ids of the landmarks it observed (no -1)
+    and the other per-keypoint arrays are emptied (0 rows).
     """
 
     id: int
