@@ -44,10 +44,11 @@ def write_state(path: str | Path, header: dict, arrays: dict[str, np.ndarray]) -
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def read_npz_with_header(path: Path, what: str) -> tuple[object, dict[str, np.ndarray]]:
+def read_npz_with_header(path: Path, what: str, expected_format: str) -> tuple[dict, dict[str, np.ndarray]]:
     """(the parsed JSON `header` entry, the other arrays) of an `.npz` read with allow_pickle=False;
     StateFileError naming `path` and `what` ("keyplaces map", ...) when the file is missing,
-    unreadable, or has no valid header. The caller checks the header's format and version."""
+    unreadable, has no valid header, or the header's "format" is not `expected_format`. The caller
+    checks the format version."""
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}
@@ -62,16 +63,16 @@ def read_npz_with_header(path: Path, what: str) -> tuple[object, dict[str, np.nd
         header = json.loads(arrays.pop("header").tobytes().decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
         raise StateFileError(f"{path}: the {what} header is not valid JSON ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != expected_format:
+        found = header.get("format") if isinstance(header, dict) else type(header).__name__
+        raise StateFileError(f"{path}: format {found!r} is not {expected_format!r} (not a {what} file)")
     return header, arrays
 
 
 def read_state(path: str | Path) -> tuple[dict, StateArrays]:
     """(header, arrays) of a state file written by `write_state`; StateFileError when it is not one."""
     path = Path(path)
-    header, arrays = read_npz_with_header(path, "keyplaces map")
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        found = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise StateFileError(f"{path}: format {found!r} is not {FORMAT_NAME!r} (not a keyplaces map file)")
+    header, arrays = read_npz_with_header(path, "keyplaces map", FORMAT_NAME)
     version = header.get("format_version")
     if not isinstance(version, int) or isinstance(version, bool):
         raise StateFileError(f"{path}: format version {version!r} is not an integer")

@@ -109,11 +109,7 @@ class KMeansVocabulary:
     def load(cls, path: str | Path) -> KMeansVocabulary:
         """The vocabulary saved at `path`; StateFileError naming the file when it is missing, truncated or foreign."""
         path = Path(path)
-        header, arrays = read_npz_with_header(path, "k-means vocabulary")
-        if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-            found = header.get("format") if isinstance(header, dict) else type(header).__name__
-            raise StateFileError(f"{path}: not a k-means vocabulary file (format {found!r}, "
-                                 f"expected {FORMAT_NAME!r})")
+        header, arrays = read_npz_with_header(path, "k-means vocabulary", FORMAT_NAME)
         if "centres" not in arrays:
             raise StateFileError(f"{path}: not a k-means vocabulary file (no centres)")
         centres = arrays["centres"]

@@ -75,10 +75,7 @@ def save_vocabulary(vocabulary, path: str | Path) -> Path:
 
 
 def _read(path: Path) -> tuple[dict, dict]:
-    header, arrays = read_npz_with_header(path, "keyplaces vocabulary")
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        found = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise StateFileError(f"{path}: format {found!r} is not {FORMAT_NAME!r}")
+    header, arrays = read_npz_with_header(path, "keyplaces vocabulary", FORMAT_NAME)
     version = header.get("format_version")
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise StateFileError(
