@@ -394,14 +394,12 @@ class FrontEnd:
         first_frames = np.array([landmarks[i].frames[0] for i in landmark_ids.tolist()], np.int64)
         first_keypoints = np.array([landmarks[i].keypoints[0] for i in landmark_ids.tolist()], np.float64)
         anchored = np.empty_like(points_w)
-        K_inv = np.linalg.inv(self.K)
         for f0 in np.unique(first_frames).tolist():
             rows = np.flatnonzero(first_frames == f0)
             kf_id, T_ref_c, _ = self._frame_refs[f0]
             T_w_a = (self.keyframes[kf_id].T_w_c if kf_id is not None else np.eye(4)) @ T_ref_c
-            depth = transform(invert(T_w_a), points_w[rows])[:, 2:3]
-            rays = np.hstack([first_keypoints[rows], np.ones((len(rows), 1))]) @ K_inv.T
-            anchored[rows] = transform(T_w_a, rays * depth)
+            depth = transform(invert(T_w_a), points_w[rows])[:, 2]
+            anchored[rows] = transform(T_w_a, back_project(first_keypoints[rows], depth, self.K))
         uv, z = project(anchored, T_c_w, self.K)
         return np.where(z > 0, np.linalg.norm(uv - keypoints, axis=1), np.inf)
 
