@@ -44,7 +44,7 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
     steps = {s: 0.0 for s in STEPS}
     read_s = 0.0
     keyframe_flags = []
-    agreement = TrackAgreement(tolerance_px=2.0)
+    agreements = [TrackAgreement(tolerance_px=2.0)]
     depth: dict[int, np.ndarray] = {}
     for i in range(len(seq)):
         t0 = time.perf_counter()
@@ -59,7 +59,7 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
             steps[s] += v
         if score_against_depth:
             depth[frame.index] = frame.depth_m
-            agreement = agreement + score_tracks(out.ended_tracks, depth, seq.gt_poses, seq.calibration.K)
+            agreements.append(score_tracks(out.ended_tracks, depth, seq.gt_poses, seq.calibration.K))
             # keep the depth of the frames an open track still starts at or observes after
             landmarks = front_end.store.landmarks
             oldest = min((landmarks[i].frames[0] for i in front_end.store.active), default=frame.index)
@@ -67,7 +67,8 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
                 del depth[index]
     ended = front_end.finish()
     if score_against_depth:
-        agreement = agreement + score_tracks(ended, depth, seq.gt_poses, seq.calibration.K)
+        agreements.append(score_tracks(ended, depth, seq.gt_poses, seq.calibration.K))
+    agreement = TrackAgreement.combine(agreements)
     is_keyframe = np.array(keyframe_flags, dtype=bool)
     indices, poses, measured = front_end.trajectory()
     gt = seq.gt_poses[indices]

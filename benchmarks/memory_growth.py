@@ -3,8 +3,9 @@
 Run as `python3 benchmarks/memory_growth.py [--frames 10000] [--every 500]`. The office world is
 walked for as many laps as the frames need (320x240, 2 m/s, 384 frames a lap) through the whole
 MappingSystem, with no results folder. Every `--every` frames it prints the process's resident
-memory (VmRSS from /proc after glibc's malloc_trim, Linux) beside what the stages hold: the vocabulary's and the key-place
-map's bytes, the front end's keyframes, the topic window and the pose graph's nodes. The slope of
+memory (VmRSS from /proc after glibc's malloc_trim, Linux) beside what the stages hold: the
+vocabulary's and the key-place map's bytes, the front end's keyframes, the topic window and the
+pose graph's nodes. The slope of
 the resident memory over the second half of the run, in kB per frame, is the growth figure; the
 key-place map is expected to grow with the places, everything else should not.
 """

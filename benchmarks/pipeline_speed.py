@@ -37,7 +37,7 @@ KITTI_06 = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "
 def run(name: str, sequence, config: KeyplacesConfig) -> None:
     system = build_mapping_system(config, sequence.calibration)
     cpu_ms, read_s = [], 0.0
-    wall0, cpu0 = time.perf_counter(), time.process_time()
+    wall0 = time.perf_counter()
     for i in range(len(sequence)):
         t0 = time.perf_counter()
         frame = sequence[i]

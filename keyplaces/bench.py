@@ -54,8 +54,8 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 # Columns in table order; the timing ones differ between runs of the same job.
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
            "places_covered", "places", "ari", "nmi", "loops_accepted", "loops_rejected", "loop_precision",
-           "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m", "ate_optimised_m", "kitti_t_err_percent",
-           "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
+           "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m",
+           "ate_optimised_m", "kitti_t_err_percent", "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
 
 

@@ -56,13 +56,18 @@ class TrackAgreement:
         return float(self.agrees.mean()) if self.n_observations else float("nan")
 
     def __add__(self, other: TrackAgreement) -> TrackAgreement:
-        if other.tolerance_px != self.tolerance_px:
-            raise ValueError(f"cannot combine agreements at {self.tolerance_px} and {other.tolerance_px} px")
-        return TrackAgreement(self.tolerance_px, np.concatenate([self.errors_px, other.errors_px]),
-                              np.concatenate([self.magnification, other.magnification]),
-                              np.concatenate([self.visible, other.visible]),
-                              self.scored_tracks + other.scored_tracks,
-                              self.unanchored_tracks + other.unanchored_tracks)
+        return TrackAgreement.combine([self, other])
+
+    @staticmethod
+    def combine(parts: list[TrackAgreement]) -> TrackAgreement:
+        """One agreement of all the parts' observations (one copy, however many parts)."""
+        tolerances = {p.tolerance_px for p in parts}
+        if len(tolerances) != 1:
+            raise ValueError(f"cannot combine agreements at {sorted(tolerances)} px")
+        return TrackAgreement(parts[0].tolerance_px, np.concatenate([p.errors_px for p in parts]),
+                              np.concatenate([p.magnification for p in parts]),
+                              np.concatenate([p.visible for p in parts]),
+                              sum(p.scored_tracks for p in parts), sum(p.unanchored_tracks for p in parts))
 
     def summary(self) -> str:
         magnified = self.magnification > 1.25
