@@ -55,17 +55,24 @@ class TrackingConfig(StrictModel):
     max_jump_deg: float = Field(45.0, gt=0.0)
     align_tracks: bool = Field(True, description="move tracked keypoints to sub-pixel positions by KLT from the "
                                "landmark's observation in the previous frame")
+    align_magnified: bool = Field(False, description="scale the previous observation's patch by the magnification "
+                                  "the landmark's depths predict before that alignment (translation-only KLT on a "
+                                  "magnified patch drifts a fraction of a pixel per frame, adding up along a track); "
+                                  "measured on 400 synthetic frames without the anchor check: slid observations 6.3% "
+                                  "-> 4.2%, but more small jumps, agreement 89.7% -> 90.3% only, so off")
     alignment_window_px: int = Field(7, ge=5, description="KLT window of that alignment")
     max_alignment_px: float = Field(1.5, gt=0.0, description="an alignment moving a detection farther than this "
                                     "(times its scale) is not used")
     drop_misaligned: bool = Field(True, description="drop an association whose alignment failed")
     track_anchor_px: float | None = Field(
-        None, gt=0.0, description="a tracked keypoint farther than this from where its track's first observation "
-        "puts the landmark (that ray at the landmark's depth, under the first frame's and this frame's poses) ends "
-        "the track there, though it still served the pose; None: no check. 1.5 lifts the synthetic world's track "
-        "agreement with ground truth from 89.5% to 97% (keyplaces.slam.track_agreement) and KITTI 06's final "
-        "error from 1.49% to 1.27%, but is off by default until the later stages are checked with it: it changes "
-        "the key-places of tests/test_map_state.py's short reference run (1 instead of 5, no loop)")
+        1.5, gt=0.0, description="a tracked keypoint farther than this from where its track's first observation "
+        "puts the landmark (that ray at the landmark's depth, under the first frame's and this frame's poses) is "
+        "handled by track_anchor_action, though it still serves the pose; None: no check. Measured (benchmarks/"
+        "frontend.py synthetic, 1,538 frames): track agreement with ground truth 89.5% without, 96.3% with skip")
+    track_anchor_action: Literal["skip", "end"] = Field(
+        "skip", description="skip: that observation is left out of the track, the landmark stays matched and "
+        "tracked (the track keeps its length in frames, its observations stay on the first one's ray); end: the "
+        "track ends there (shorter tracks, measured to starve the vocabulary: 2,903 -> 381 words on the default run)")
     track_max_gap: int = Field(2, ge=0, description="frames a landmark may go unseen before its track ends")
     min_track_length: int = Field(2, ge=1, description="shorter feature tracks are not handed on")
 

@@ -9,11 +9,14 @@ from keyplaces.types import FeatureTrack
 
 
 class Landmark:
-    """position_w: (3,) float64. descriptor: (D,) the latest observation's, used for matching.
-    keyframe_features: {kf_id: feature index} of the keyframes that observe it."""
+    """position_w: (3,) float64. descriptor: (D,) the latest match's, used for matching; last_keypoint
+    (2,) float32 and last_seen: the latest match's keypoint and frame, where tracking carries it on
+    from. frames / keypoints / descriptors: the recorded observations, the feature track handed on;
+    a match can be followed without being recorded (`follow`). keyframe_features: {kf_id: feature
+    index} of the keyframes that observe it."""
 
     __slots__ = ("id", "position_w", "descriptor", "frames", "keypoints", "descriptors", "last_seen",
-                 "keyframe_features")
+                 "last_keypoint", "keyframe_features")
 
     def __init__(self, landmark_id: int, position_w: np.ndarray, descriptor: np.ndarray):
         self.id = landmark_id
@@ -23,6 +26,7 @@ class Landmark:
         self.keypoints: list[np.ndarray] = []
         self.descriptors: list[np.ndarray] = []
         self.last_seen = -1
+        self.last_keypoint = np.zeros(2, np.float32)
         self.keyframe_features: dict[int, int] = {}
 
     def observe(self, frame_index: int, keypoint: np.ndarray, descriptor: np.ndarray) -> None:
@@ -31,7 +35,13 @@ class Landmark:
         self.frames.append(frame_index)
         self.keypoints.append(np.asarray(keypoint, dtype=np.float32))
         self.descriptors.append(descriptor)
+        self.follow(frame_index, keypoint, descriptor)
+
+    def follow(self, frame_index: int, keypoint: np.ndarray, descriptor: np.ndarray) -> None:
+        """The landmark was matched here (tracking carries on from this keypoint and descriptor), but
+        the observation is not recorded in its track."""
         self.descriptor = descriptor
+        self.last_keypoint = np.asarray(keypoint, dtype=np.float32)
         self.last_seen = frame_index
 
     def to_track(self) -> FeatureTrack:

@@ -61,6 +61,7 @@ def front_end_state_arrays(front_end: FrontEnd) -> tuple[dict[str, np.ndarray], 
         "lm_position_w": np.array([lm.position_w for lm in landmarks], np.float64).reshape(-1, 3),
         "lm_descriptor": np.array([lm.descriptor for lm in landmarks], dtype).reshape(-1, dim),
         "lm_last_seen": np.array([lm.last_seen for lm in landmarks], np.int64),
+        "lm_last_keypoint": np.array([lm.last_keypoint for lm in landmarks], np.float32).reshape(-1, 2),
         "lm_active": np.array(sorted(fe.store.active), np.int64),
     })
     arrays.update(pack_ragged("lm_frames", [lm.frames for lm in landmarks], np.int64))
@@ -159,6 +160,7 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
     positions = arrays.get("lm_position_w", np.float64, (n_lm, 3))
     descriptor = arrays.get("lm_descriptor", dtype, (n_lm, dim))
     last_seen = arrays.get("lm_last_seen", np.int64, (n_lm,))
+    last_keypoint = arrays.get("lm_last_keypoint", np.float32, (n_lm, 2))
     lm_frames = arrays.ragged("lm_frames", np.int64)
     lm_keypoints = arrays.ragged("lm_keypoints", np.float32, (2,))
     lm_descriptors = arrays.ragged("lm_descriptors", dtype, (dim,))
@@ -172,6 +174,7 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
         lm.keypoints = list(lm_keypoints[i].copy())
         lm.descriptors = list(lm_descriptors[i].copy())
         lm.last_seen = int(last_seen[i])
+        lm.last_keypoint = last_keypoint[i].copy()
         lm.keyframe_features = {int(a): int(b) for a, b in lm_kf[i]}
         fe.store.landmarks[lm.id] = lm
     active = arrays.get("lm_active", np.int64, (None,))

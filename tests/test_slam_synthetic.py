@@ -72,18 +72,35 @@ def _agreement(synthetic_frames, config: FrontEndConfig):
 
 
 def test_feature_tracks_agree_with_ground_truth_correspondences(synthetic_frames):
-    # tracks ended where they drift from their first observation's ray (tracking.track_anchor_px; off by
-    # default, see its description)
-    agreement = _agreement(synthetic_frames, FrontEndConfig(tracking={"track_anchor_px": 1.5}))
+    # by default, an observation that drifted from its first observation's ray is left out of the track
+    # (tracking.track_anchor_px, track_anchor_action "skip")
+    agreement = _agreement(synthetic_frames, FrontEndConfig())
     assert agreement.n_observations > 5000 and agreement.unanchored_tracks == 0
     # issue 4: at least 95% of the track observations within a flat 2 px of the true correspondence
     assert agreement.fraction >= 0.95, agreement.summary()
 
 
+def test_skipping_drifted_observations_keeps_the_tracks(synthetic_frames):
+    # leaving a drifted observation out keeps its track going (the landmark is still matched); ending the
+    # track there ("end") cuts it short: the same agreement, but tracks that span fewer frames
+    seq, frames = synthetic_frames
+
+    def tracks(config):
+        front_end = build_front_end(config, seq.calibration, seed=0)
+        outputs = [front_end.process(f) for f in frames]
+        return [t for o in outputs for t in o.ended_tracks] + front_end.finish()
+
+    skip = tracks(FrontEndConfig())
+    end = tracks(FrontEndConfig(tracking={"track_anchor_action": "end"}))
+    span = lambda ts: np.mean([t.frames[-1] - t.frames[0] for t in ts])  # noqa: E731
+    assert span(skip) > 1.1 * span(end)
+    assert all(np.all(np.diff(t.frames) > 0) for t in skip)
+
+
 def test_ungated_tracks_drift_as_the_camera_approaches(synthetic_frames):
     # without that check, tracks followed frame to frame slide as their patch is magnified: the misses
     # are where the camera came closer
-    agreement = _agreement(synthetic_frames, FrontEndConfig())
+    agreement = _agreement(synthetic_frames, FrontEndConfig(tracking={"track_anchor_px": None}))
     misses = ~agreement.agrees
     assert agreement.fraction >= 0.85, agreement.summary()
     assert misses[agreement.magnification > 1.25].mean() > 3 * misses[agreement.magnification <= 1.1].mean()
