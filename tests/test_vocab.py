@@ -345,3 +345,48 @@ def test_gamma_moves_first_visit_mass_to_the_words_learned_from_it():
     # new features fell into, lose part of their mass with them (here half the frames are new-area).
     assert moved_old > 0.45
     assert (moved_new + moved_old) / 2 > (merges_new + merges_old) / 2 + 0.2
+
+
+def test_leaf_match_rule_judges_a_feature_against_its_nearest_leaf(world):
+    """A broad word (25 Gaussians' landmarks) matches a feature between its leaves; the leaf rule does not.
+
+    Ground truth: re-observations of the learned landmarks (their track means plus fresh noise of
+    the generating std) pass the leaf rule at about the 16-axis 3-sigma rate; points halfway
+    between two Gaussians' centres lie far from every leaf and fail it.
+    """
+    rng, centres, tracks, _, vocab = world
+    leaf = build_vocabulary(VocabularyConfig(match_reference="leaf"), "sift", seed=0).add_tracks(tracks)
+    np.testing.assert_array_equal(leaf.leaf_word_, vocab.leaf_word_)  # the rule changes no word
+    landmarks = np.stack([t.descriptors.mean(axis=0) for t in tracks[:300]])
+    again = (landmarks + rng.normal(0, 3.0, landmarks.shape)).astype(np.float32)
+    words, matched = leaf.quantize(again, return_matched=True)
+    np.testing.assert_array_equal(words, vocab.quantize(again))
+    assert matched.mean() >= 0.85
+    between = ((centres[:-1] + centres[1:]) / 2 + rng.normal(0, 3.0, (len(centres) - 1, DIM))).astype(np.float32)
+    assert leaf.quantize(between, return_matched=True)[1].mean() <= 0.1
+
+
+def test_update_helpers_equal_their_reference_forms():
+    from keyplaces.vocab.clusters import ClusterStats, GrowingStats
+    from keyplaces.vocab.merging import smallest_per_row
+    from keyplaces.vocab.online import canonical_order
+
+    rng = np.random.default_rng(5)
+    means = rng.integers(0, 3, (400, 64)) / 2.0  # many ties, as ORB bit frequencies
+    means[:, :8] = rng.integers(0, 2, (400, 8))
+    n = rng.integers(1, 4, 400)
+    np.testing.assert_array_equal(canonical_order(means, n),
+                                  np.lexsort([n] + [means[:, d] for d in range(63, -1, -1)]))
+    values = rng.normal(size=(50, 5000)).astype(np.float32)
+    values[:, ::7] = np.round(values[:, ::7], 1)  # ties broken by column
+    values[:, 3] = -0.0
+    expected = np.array([np.lexsort((np.arange(5000), row))[:8] for row in values])
+    np.testing.assert_array_equal(smallest_per_row(values, 8), expected)
+    store = GrowingStats(ClusterStats.empty(3))
+    reference = ClusterStats.empty(3)
+    for step in range(6):
+        keep = rng.random(len(reference)) > 0.2
+        batch = ClusterStats(rng.integers(1, 9, 7), rng.normal(size=(7, 3)), rng.random((7, 3)))
+        reference, grown = reference.take_concat(keep, batch), store.keep_and_append(keep, batch)
+        for a, b in zip((reference.n, reference.mean, reference.m2), (grown.n, grown.mean, grown.m2)):
+            np.testing.assert_array_equal(a, b)

@@ -74,6 +74,50 @@ class ClusterStats:
         return self.n.nbytes + self.mean.nbytes + self.m2.nbytes
 
 
+class GrowingStats:
+    """ClusterStats that grow in place: rows are appended into spare capacity instead of copying all of them.
+
+    An update adds a batch of leaves to many thousands: a fresh concatenation would copy (and
+    page in) every leaf's two (D,) float64 rows each time. Capacity grows by half when full.
+    `view()` shares memory with the store: `keep_and_append` rewrites the rows after the first
+    removed one, so a view taken before it describes the old rows only until then.
+    """
+
+    GROWTH = 1.5
+
+    def __init__(self, stats: ClusterStats):
+        self._arrays = [stats.n, stats.mean, stats.m2]
+        self.size = len(stats)
+
+    def view(self) -> ClusterStats:
+        return ClusterStats(*(a[: self.size] for a in self._arrays))
+
+    def keep_and_append(self, keep: np.ndarray, other: ClusterStats) -> ClusterStats:
+        """Drop the rows where keep (size,) bool is False (order kept), append other's rows; the new view."""
+        n_kept = int(np.count_nonzero(keep))
+        if n_kept < self.size:
+            first = int(np.argmin(keep))
+            for a in self._arrays:
+                a[first:n_kept] = a[first : self.size][keep[first:]]
+        needed = n_kept + len(other)
+        if needed > len(self._arrays[0]):
+            capacity = max(needed, int(self.GROWTH * len(self._arrays[0])))
+            grown = []
+            for a, b in zip(self._arrays, (other.n, other.mean, other.m2)):
+                out = np.empty((capacity,) + a.shape[1:], np.result_type(a, b))
+                out[:n_kept] = a[:n_kept]
+                grown.append(out)
+            self._arrays = grown
+        for a, b in zip(self._arrays, (other.n, other.mean, other.m2)):
+            a[n_kept:needed] = b
+        self.size = needed
+        return self.view()
+
+    def nbytes(self) -> int:
+        """Bytes held, spare capacity included."""
+        return sum(a.nbytes for a in self._arrays)
+
+
 def merge_pair(n_a, mean_a, m2_a, n_b, mean_b, m2_b):
     """Statistics of the union of two clusters: (n, (D,) mean, (D,) m2), exact."""
     n = n_a + n_b

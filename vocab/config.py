@@ -45,6 +45,10 @@ class VocabularyConfig(StrictModel):
     match_dims: int = Field(
         16, ge=1, description="leading PCA axes on which the match test is made (see keyplaces.vocab.index.match_limits)"
     )
+    match_reference: Literal["word", "leaf"] = Field(
+        "word", description="what a feature's match is judged against: its word's spread plus the observation "
+                            "noise (word), or its nearest leaf's observation noise (leaf; does not widen as words "
+                            "merge, see keyplaces.vocab.index.leaf_match_limits)")
     min_std_orb: float = Field(0.2, gt=0.0, description="floor of a bit's standard deviation (ORB bits are 0/1)")
     min_std_sift: float = Field(2.0, gt=0.0, description="floor of a SIFT dimension's standard deviation")
     match_rate_threshold: float = Field(0.9, gt=0.0, le=1.0, description="update when the match rate falls below")

@@ -58,12 +58,33 @@ def match_limits(
     return (match_sigma * np.maximum(np.sqrt(var), min_std)).astype(np.float32)
 
 
+def leaf_match_limits(
+    leaf_n: np.ndarray, noise_var: np.ndarray, min_std: float, match_sigma: float, match_dims: int
+) -> np.ndarray:
+    """(L, m) float32: how far a feature may lie from its nearest LEAF's projected mean along the first m axes.
+
+    The paper's "three standard deviations of the closest cluster", with the closest cluster the
+    nearest elementary cluster: a leaf is one landmark's track, so a new observation of that
+    landmark scatters about the leaf's mean by the observation noise (`noise_var` (d,), pooled over
+    all tracks: a track's own 2-5 observations estimate it far worse) plus the uncertainty of the
+    mean itself, noise / n (leaf_n (L,) observations). Unlike a word's spread this does not grow
+    when words merge, so the match rate keeps telling appearance the leaves explain from appearance
+    they do not (`match_limits`' word rule saturates once words are broad).
+    """
+    m = min(match_dims, len(noise_var))
+    n = np.maximum(np.asarray(leaf_n, dtype=np.float64), 1.0)
+    var = np.asarray(noise_var, dtype=np.float64)[None, :m] * (1.0 + 1.0 / n[:, None])
+    return (match_sigma * np.maximum(np.sqrt(var), min_std)).astype(np.float32)
+
+
 class ForestIndex:
     """Read-only search structure over one version of the vocabulary.
 
     leaf_mean: (L, D) means of the leaves; leaf_word: (L,) int64 word of each leaf;
     word_mean: (W, D) root means; word_limit: (W, m) float32 match limits along the first m
-    projected axes (`match_limits`).
+    projected axes (`match_limits`); leaf_limit: None, or (L, m) float32 limits about each leaf
+    (`leaf_match_limits`): a feature then matches when within the limits of its nearest leaf, and
+    word_limit is unused; leaf_points: projection(leaf_mean) (L, d) float32 when already computed.
     """
 
     def __init__(
@@ -75,6 +96,8 @@ class ForestIndex:
         word_limit: np.ndarray,
         root_visit_ratio: float,
         max_visited_words: int,
+        leaf_limit: np.ndarray | None = None,
+        leaf_points: np.ndarray | None = None,
     ):
         self.projection = projection
         n_words = len(word_mean)
@@ -83,7 +106,8 @@ class ForestIndex:
         order = np.argsort(leaf_word, kind="stable")
         self.leaf_ids = order.astype(np.int64)
         self.leaf_word = leaf_word[order].astype(np.int64)
-        self.leaf_points = projection(leaf_mean[order])
+        # Projected in the leaves' own order (a row's float32 product does not depend on the rows' order).
+        self.leaf_points = (projection(leaf_mean) if leaf_points is None else np.asarray(leaf_points))[order]
         self.leaf_sqnorm = np.einsum("ij,ij->i", self.leaf_points, self.leaf_points)
         counts = np.bincount(self.leaf_word, minlength=n_words)
         self.word_leaf_count = counts.astype(np.int64)
@@ -96,16 +120,23 @@ class ForestIndex:
         self.match_dims = self.word_limit.shape[1]
         if len(self.word_limit) != n_words or self.match_dims > self.root_points.shape[1]:
             raise ValueError(f"word_limit of shape {self.word_limit.shape} does not fit {self.root_points.shape} roots")
+        self.leaf_limit = None
+        if leaf_limit is not None:
+            self.leaf_limit = np.asarray(leaf_limit, dtype=np.float32)[order]
+            self.match_dims = self.leaf_limit.shape[1]
+            if len(self.leaf_limit) != len(order) or self.match_dims > self.root_points.shape[1]:
+                raise ValueError(f"leaf_limit of shape {self.leaf_limit.shape} does not fit {len(order)} leaves")
 
     @property
     def n_words(self) -> int:
         return len(self.root_points)
 
-    def _visits(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _visits(self, z: np.ndarray, every_feature: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The words each feature visits, for features z (N, d) float32.
 
         Returns (nearest root's word (N,) int64, and for the features that visit several words,
-        (V,) int64 feature and word of every visit, grouped by feature).
+        or for all features with every_feature, (V,) int64 feature and word of every visit, grouped
+        by feature).
 
         Measured against alternatives, all exact (the synthetic world's 2,903 roots, 1,500 features,
         one thread, a loaded machine): blocks of rows in a cache-sized scratch buffer with row
@@ -127,14 +158,18 @@ class ForestIndex:
             best = sq.argmin(axis=1)
             nearest[start : start + len(block)] = best
             if self.max_visited == 1:
+                if every_feature:
+                    features.append(rows + start)
+                    words.append(best)
                 continue
             feature_sq = np.einsum("ij,ij->i", block, block)
             limit = self.visit_sq_ratio * (sq[rows, best] + feature_sq) - feature_sq + 1e-6
             flat = np.flatnonzero(sq <= limit[:, None])
             row_of, word_of = np.divmod(flat, sq.shape[1])
             per_row = np.bincount(row_of, minlength=len(block))
-            several = per_row[row_of] > 1
-            row_of, word_of = row_of[several], word_of[several]
+            if not every_feature:
+                several = per_row[row_of] > 1
+                row_of, word_of = row_of[several], word_of[several]
             if per_row.max() > self.max_visited:  # more roots within the ratio than may be visited: the nearest
                 order = np.lexsort((sq[row_of, word_of], row_of))
                 row_of, word_of = row_of[order], word_of[order]
@@ -154,14 +189,15 @@ class ForestIndex:
         The word is the word of the nearest leaf among the visited words' leaves. A feature that
         visits a single word takes it without comparing leaves (its nearest leaf is one of that
         word's); its leaf id is then the word's first leaf (leaf ids serve the "last seen" record
-        of pruning, which is per word).
+        of pruning, which is per word). With leaf limits, every feature's nearest leaf is found
+        (the match is judged against it); the words are the same either way.
         """
         n = len(vectors)
         if n == 0:
             empty = np.zeros(0, np.int64)
             return empty, empty, np.zeros(0, bool)
         z = self.projection(vectors)
-        words, feature_of_visit, word_of_visit = self._visits(z)
+        words, feature_of_visit, word_of_visit = self._visits(z, every_feature=self.leaf_limit is not None)
         leaves = self.word_leaf_start[words]
         if len(feature_of_visit):  # grouped by feature (`_visits`)
             counts = self.word_leaf_count[word_of_visit]
@@ -182,7 +218,10 @@ class ForestIndex:
             leaves[pair_feature[starts]] = best
             words[pair_feature[starts]] = self.leaf_word[best]
         m = self.match_dims
-        matched = np.all(np.abs(z[:, :m] - self.root_points[words, :m]) <= self.word_limit[words], axis=1)
+        if self.leaf_limit is None:
+            matched = np.all(np.abs(z[:, :m] - self.root_points[words, :m]) <= self.word_limit[words], axis=1)
+        else:
+            matched = np.all(np.abs(z[:, :m] - self.leaf_points[leaves, :m]) <= self.leaf_limit[leaves], axis=1)
         return self.leaf_ids[leaves], words, matched
 
     def nbytes(self) -> int:
@@ -190,4 +229,5 @@ class ForestIndex:
             self.leaf_ids, self.leaf_word, self.leaf_points, self.leaf_sqnorm, self.word_leaf_count,
             self.word_leaf_start, self.root_points, self.root_affine, self.word_limit,
         )
-        return sum(a.nbytes for a in arrays) + self.projection.nbytes()
+        leaf_limit_bytes = 0 if self.leaf_limit is None else self.leaf_limit.nbytes
+        return sum(a.nbytes for a in arrays) + leaf_limit_bytes + self.projection.nbytes()

@@ -125,16 +125,24 @@ def smallest_per_row(values: np.ndarray, k: int) -> np.ndarray:
     """
     n_rows, n_cols = values.shape
     stride = n_cols // _SAMPLED_COLUMNS
-    if stride < 2 or n_cols // stride <= 2 * k:
+    if stride < 2 or n_cols // stride <= 2 * k or values.dtype != np.float32:
         part = np.argpartition(values, k - 1, axis=1)[:, :k]
         order = np.lexsort((part, np.take_along_axis(values, part, axis=1)), axis=1)
         return np.take_along_axis(part, order, axis=1)
     bound = np.partition(values[:, ::stride], k - 1, axis=1)[:, k - 1]
-    row_of, col_of = np.divmod(np.flatnonzero(values <= bound[:, None]), n_cols)
-    order = np.lexsort((col_of, values[row_of, col_of], row_of))
+    flat = np.flatnonzero(values <= bound[:, None])  # by row, then column
+    row_of, col_of = np.divmod(flat, n_cols)
+    # By row, then value, then column: one stable sort of (row, value) keys, as np.lexsort((col, value, row)).
+    order = np.argsort((row_of << 32) | ordered_bits(values.ravel()[flat]), kind="stable")
     col_of = col_of[order]
     count = np.bincount(row_of, minlength=n_rows)  # at least k in every row: the sample's k smallest
     return col_of[(np.cumsum(count) - count)[:, None] + np.arange(k)]
+
+
+def ordered_bits(values: np.ndarray) -> np.ndarray:
+    """(N,) int64 in [0, 2^32) ordered as the float32 values (N,) are (no NaN; -0.0 equals 0.0)."""
+    bits = (np.asarray(values, dtype=np.float32) + np.float32(0.0)).view(np.int32).astype(np.int64)
+    return np.where(bits < 0, bits ^ 0x7FFFFFFF, bits) + (1 << 31)
 
 
 def nearest_words(points: np.ndarray, n_neighbours: int) -> np.ndarray:

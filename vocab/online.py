@@ -23,10 +23,10 @@ import scipy.sparse as sp
 
 from keyplaces.types import FeatureTrack, VocabularyUpdate
 from keyplaces.vocab.bow import counts_vector
-from keyplaces.vocab.clusters import ClusterStats, group_stats
+from keyplaces.vocab.clusters import ClusterStats, GrowingStats, group_stats
 from keyplaces.vocab.descriptors import VECTOR_DIMS, check_kind, descriptor_vectors
 from keyplaces.vocab.fisher import FisherCriterion
-from keyplaces.vocab.index import ForestIndex, match_limits
+from keyplaces.vocab.index import ForestIndex, leaf_match_limits, match_limits
 from keyplaces.vocab.merging import agglomerate
 from keyplaces.vocab.projection import Projection
 
@@ -34,6 +34,7 @@ logger = logging.getLogger(__name__)
 
 PENDING_DTYPE = {"orb": np.uint8, "sift": np.float32}
 _SHARE_STEPS = 256.0
+MATCH_REFERENCES = ("word", "leaf")
 
 
 def projected_scatter(projection: Projection, tracks: list[np.ndarray]) -> np.ndarray:
@@ -45,6 +46,28 @@ def projected_scatter(projection: Projection, tracks: list[np.ndarray]) -> np.nd
     starts = np.cumsum(lengths) - lengths
     mean = np.add.reduceat(z, starts, axis=0) / lengths[:, None]
     return np.add.reduceat((z - np.repeat(mean, lengths, axis=0)) ** 2, starts, axis=0)
+
+
+def canonical_order(mean: np.ndarray, n: np.ndarray, leading: int = 8) -> np.ndarray:
+    """(K,) int64: the order of rows of mean (K, D) by their values, column 0 first, ties by n (K,).
+
+    The same as np.lexsort over all D columns and n, in less time: the leading columns order
+    almost every row; only runs of rows equal in those are sorted on the rest.
+    """
+    dim = mean.shape[1]
+    if dim <= leading:
+        return np.lexsort([n] + [mean[:, d] for d in range(dim - 1, -1, -1)])
+    order = np.lexsort([mean[:, d] for d in range(leading - 1, -1, -1)])
+    head = mean[order, :leading]
+    tied_next = np.all(head[1:] == head[:-1], axis=1)
+    if not tied_next.any():
+        return order
+    run_id = np.cumsum(np.r_[True, ~tied_next]) - 1
+    tied = np.flatnonzero(np.bincount(run_id)[run_id] > 1)  # positions in runs of more than one row
+    rows = order[tied]
+    rest = [n[rows]] + [mean[rows, d] for d in range(dim - 1, leading - 1, -1)] + [run_id[tied]]
+    order[tied] = rows[np.lexsort(rest)]
+    return order
 
 
 class OnlineVocabulary:
@@ -78,6 +101,7 @@ class OnlineVocabulary:
         auto_update: bool,
         max_pca_samples: int,
         gamma_transitions: bool = False,
+        match_reference: str = "word",
     ):
         self.descriptor_kind = check_kind(descriptor_kind)
         self.seed = seed
@@ -99,6 +123,9 @@ class OnlineVocabulary:
         self.auto_update = auto_update
         self.max_pca_samples = max_pca_samples
         self.gamma_transitions = gamma_transitions
+        if match_reference not in MATCH_REFERENCES:
+            raise ValueError(f"match_reference {match_reference!r} is unknown: expected one of {MATCH_REFERENCES}")
+        self.match_reference = match_reference
 
         dim = VECTOR_DIMS[descriptor_kind]
         self.dim = dim
@@ -121,12 +148,22 @@ class OnlineVocabulary:
         self._window: deque[tuple[int, int]] = deque(maxlen=match_window_frames)
 
     # ----------------------------------------------------------------- properties
+    @property
+    def leaves_(self) -> ClusterStats:
+        """The elementary clusters (L leaves), in arrival order."""
+        return self._leaf_store.view()
+
+    @leaves_.setter
+    def leaves_(self, stats: ClusterStats) -> None:
+        self._leaf_store = GrowingStats(stats)
+
     def params(self) -> dict:
         names = (
             "seed projection_dims merge_neighbours root_visit_ratio max_visited_words match_sigma match_dims "
             "min_std match_rate_threshold match_window_frames min_frames_between_updates min_tracks_per_update "
             "max_pending_tracks "
-            "min_track_length prune_idle_updates prune_max_observations auto_update max_pca_samples gamma_transitions"
+            "min_track_length prune_idle_updates prune_max_observations auto_update max_pca_samples gamma_transitions "
+            "match_reference"
         ).split()
         return {"descriptor_kind": self.descriptor_kind, **{name: getattr(self, name) for name in names}}
 
@@ -154,7 +191,7 @@ class OnlineVocabulary:
 
     def memory_bytes(self) -> int:
         """Bytes of every array the vocabulary holds (leaves, words, search index, gathered tracks)."""
-        total = self.leaves_.nbytes() + self.words_.nbytes()
+        total = self._leaf_store.nbytes() + self.words_.nbytes()
         total += self.leaf_word_.nbytes + self.leaf_born_.nbytes + self.leaf_last_hit_.nbytes
         total += self.leaf_projected_m2_.nbytes + self.word_hits_.nbytes
         total += self.criterion_.centroid_.nbytes + sum(p.nbytes for p in self.pending_)
@@ -193,7 +230,7 @@ class OnlineVocabulary:
             self.projection_ = Projection.fit(new.mean, self.projection_dims, self.max_pca_samples, self.seed)
         new_projected_m2 = projected_scatter(self.projection_, gathered)
         self.pending_ = []
-        canonical = np.lexsort([new.n] + [new.mean[:, d] for d in range(self.dim - 1, -1, -1)])
+        canonical = canonical_order(new.mean, new.n)
         new, new_projected_m2 = new.take(canonical), new_projected_m2[canonical]
 
         n_old = self.n_words
@@ -218,7 +255,7 @@ class OnlineVocabulary:
         old_to_working[kept] = np.arange(len(kept))
         keep_leaf = ~pruned[self.leaf_word_] if n_old else np.zeros(0, bool)
         self.version_ += 1
-        self.leaves_ = self.leaves_.take_concat(keep_leaf, new)
+        self._leaf_store.keep_and_append(keep_leaf, new)
         self.leaf_word_ = np.concatenate(
             [new_id[old_to_working[self.leaf_word_[keep_leaf]]], new_id[len(kept) + np.arange(len(new))]]
         )
@@ -294,11 +331,14 @@ class OnlineVocabulary:
             pruned[:] = False
         return pruned
 
-    def word_projected_variance(self) -> np.ndarray:
-        """(n_words, d) float64: each word's variance along the PCA axes (exact, from its leaves)."""
-        projected = ClusterStats(
-            self.leaves_.n, self.projection_(self.leaves_.mean).astype(np.float64), self.leaf_projected_m2_
-        )
+    def word_projected_variance(self, leaf_points: np.ndarray | None = None) -> np.ndarray:
+        """(n_words, d) float64: each word's variance along the PCA axes (exact, from its leaves).
+
+        leaf_points: the leaves' projected means (L, d) float32, when the caller has them already.
+        """
+        if leaf_points is None:
+            leaf_points = self.projection_(self.leaves_.mean)
+        projected = ClusterStats(self.leaves_.n, leaf_points.astype(np.float64), self.leaf_projected_m2_)
         return group_stats(projected, self.leaf_word_, self.n_words).variance()
 
     def observation_noise_variance(self) -> np.ndarray:
@@ -307,13 +347,16 @@ class OnlineVocabulary:
         return self.leaf_projected_m2_.sum(axis=0) / dof
 
     def _build_index(self) -> None:
-        limits = match_limits(
-            self.word_projected_variance(), self.observation_noise_variance(), self.min_std, self.match_sigma,
-            self.match_dims,
-        )
+        noise = self.observation_noise_variance()
+        leaf_points = self.projection_(self.leaves_.mean)  # once: the index and the limits both need them
+        limits = match_limits(self.word_projected_variance(leaf_points), noise, self.min_std, self.match_sigma,
+                              self.match_dims)
+        leaf_limits = None
+        if self.match_reference == "leaf":
+            leaf_limits = leaf_match_limits(self.leaves_.n, noise, self.min_std, self.match_sigma, self.match_dims)
         self.index_ = ForestIndex(
             self.projection_, self.leaves_.mean, self.leaf_word_, self.words_.mean, limits,
-            self.root_visit_ratio, self.max_visited_words,
+            self.root_visit_ratio, self.max_visited_words, leaf_limits, leaf_points=leaf_points,
         )
 
     # ----------------------------------------------------------------- indexing
