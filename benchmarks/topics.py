@@ -2,6 +2,7 @@
 
     python3 benchmarks/topics.py            # the grid: K 10/20/30/50 x 5,000/10,000 words
     python3 benchmarks/topics.py --quick    # K 10 and 50 at 5,000 words, 5 fold-ins
+    python3 benchmarks/topics.py --window-max-iter 2   # the grid with step 4's window EM capped
     python3 benchmarks/topics.py --synthetic [--stride 1] [--figure OUT.png]   # end to end only
 
 Part 1, the grid: a planted place stream (places of 40 frames, a 500-document window, 50-document
@@ -63,7 +64,8 @@ def timed_stream(model, X: np.ndarray, eps: float) -> dict:
             "places_ms": np.array(places_ms)}
 
 
-def grid_row(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, eps: float, seed: int = 0) -> dict:
+def grid_row(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, eps: float, seed: int = 0,
+             window_max_iter: int | None = None) -> dict:
     n_docs = WINDOW + FOLD_IN * n_fold_ins
     n_places = max(n_topics, 5)
     stream = planted_place_stream(n_places=n_places, frames_per_place=FRAMES_PER_PLACE,
@@ -71,7 +73,8 @@ def grid_row(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, eps:
                                   n_topics=n_topics, n_words=n_words, doc_length=doc_length, seed=seed)
     X, visits = stream.X[:n_docs], _visits(stream.place_labels[:n_docs])
     row = {"K": n_topics, "words": n_words, "nnz/doc": X.nnz / n_docs}
-    ours = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics), seed), X, eps)
+    options = {} if window_max_iter is None else {"window_max_iter": window_max_iter}
+    ours = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, **options), seed), X, eps)
     peer = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, model="lda"), seed), X, eps)
     fold_ins = ours["model"].updates_[1:]
     row.update({"init_ms": ours["initial_ms"], "init_iter": len(ours["model"].updates_[0]["em_history"]),
@@ -217,13 +220,15 @@ def main() -> None:
     parser.add_argument("--topics", type=int, default=10)
     parser.add_argument("--eps", type=float, default=0.2)
     parser.add_argument("--figure", default=None)
+    parser.add_argument("--window-max-iter", type=int, default=None,
+                        help="IpLSI step 4 window EM iterations at most (default: TopicsConfig's)")
     args = parser.parse_args()
     if args.synthetic:
         synthetic_end_to_end(args.stride, args.topics, args.eps, args.figure)
         return
     topics, words = ((10, 50), (5000,)) if args.quick else ((10, 20, 30, 50), (5000, 10000))
     n_fold_ins = args.fold_ins or (5 if args.quick else 10)
-    config = TopicsConfig()
+    config = TopicsConfig(**({} if args.window_max_iter is None else {"window_max_iter": args.window_max_iter}))
     print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
           f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
           f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
@@ -233,7 +238,8 @@ def main() -> None:
     print(" ".join(f"{h:>15}" for h in header), flush=True)
     for n_words in words:
         for n_topics in topics:
-            row = grid_row(n_topics, n_words, args.doc_length, n_fold_ins, args.eps)
+            row = grid_row(n_topics, n_words, args.doc_length, n_fold_ins, args.eps,
+                           window_max_iter=args.window_max_iter)
             print(" ".join(f"{row[h]:>15.2f}" if isinstance(row[h], float) else f"{row[h]:>15}" for h in header),
                   flush=True)
     print("\nPeer on a planted route (3 laps x 6 places of 40-160 frames, 1,942 frames, 120 tokens, K = 6):")
