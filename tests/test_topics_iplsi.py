@@ -265,3 +265,49 @@ def test_parameters_never_go_subnormal():
     for values in (model.p_w_z_, model.p_z_d_):
         assert not np.any((values > 0) & (values < np.finfo(np.float64).tiny))
     np.testing.assert_allclose(model.p_w_z_.sum(axis=0), 1.0, rtol=1e-12)
+
+
+def test_step_4_old_block_from_the_kept_e_step_equals_its_staying_documents_share(stream):
+    # Step 4 takes the old docs x old words posteriors from the previous update's last window
+    # E-step: its word counts less the leaving documents' must equal the staying documents' own,
+    # also after a vocabulary remap (here a permutation, carried by Γ).
+    from keyplaces.topics.em import word_counts
+
+    model = feed(IncrementalPLSI(5, window=300, fold_in=50, seed=0), stream.X[:350])
+    kept = model._last_window_e_step
+    staying = word_counts(kept.X, kept.expected, 50)
+    old_words = np.asarray(kept.X[50:].getnnz(axis=0)).ravel() > 0
+    n_dz, n_wz = model._kept_old_block(kept, 50, old_words)
+    np.testing.assert_allclose(n_wz, staying, rtol=1e-5, atol=1e-6 * staying.max())
+    np.testing.assert_array_equal(n_dz, kept.expected.n_dz[50:])
+    n_words = stream.X.shape[1]
+    permutation = np.random.default_rng(1).permutation(n_words)
+    gamma = sp.csr_matrix((np.ones(n_words), (permutation, np.arange(n_words))), shape=(n_words, n_words))
+    model.remap_words(VocabularyUpdate(version=1, gamma=gamma, n_words_old=n_words, n_words_new=n_words))
+    _, n_wz_remapped = model._kept_old_block(model._last_window_e_step, 50, old_words[np.argsort(permutation)])
+    np.testing.assert_allclose(n_wz_remapped[permutation], n_wz, rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("remap", [False, True])
+def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap):
+    # The state holds step 4's kept E-step, including the vocabulary remap composed since it ran
+    # (the case a map file resumed between a vocabulary update and the next fold-in hits).
+    from keyplaces.state import read_state, write_state
+    from keyplaces.topics.persistence import restore_topic_model, topic_model_state_arrays
+
+    n_words = stream.X.shape[1]
+    update = _merge_words_update(n_words, 3, 10)
+    later = (stream.X[350:] @ update.gamma.T).tocsr() if remap else stream.X[350:]
+    uninterrupted = feed(IncrementalPLSI(5, window=300, fold_in=50, seed=0), stream.X[:350])
+    if remap:
+        uninterrupted.remap_words(update)
+    arrays, meta = topic_model_state_arrays(uninterrupted)
+    path = write_state(tmp_path / "topics.npz", {"topics": meta}, arrays)
+    header, saved = read_state(path)
+    resumed = restore_topic_model(IncrementalPLSI(5, window=300, fold_in=50, seed=0), saved, header["topics"])
+    assert (resumed._last_window_e_step.gamma is not None) == remap
+    feed(uninterrupted, later)
+    feed(resumed, later)
+    np.testing.assert_array_equal(resumed.p_z_d_, uninterrupted.p_z_d_)
+    np.testing.assert_array_equal(resumed.p_w_z_, uninterrupted.p_w_z_)
+    assert resumed.log_likelihood_ == uninterrupted.log_likelihood_

@@ -48,12 +48,18 @@ _MAX_CACHED_ENTRIES = 1 << 22
 
 @dataclass
 class ExpectedCounts:
-    """Expected counts of one E-step. n_dz: (n_docs, K) float64; n_wz: (n_words, K) float64;
-    log_likelihood: sum f(d,w) log q(d,w) under the parameters the E-step was run with."""
+    """Expected counts of one E-step. n_dz: (n_docs, K) float64; n_wz: (n_words, K) float64 ((0, K)
+    when the E-step skipped the words); log_likelihood: sum f(d,w) log q(d,w) under the parameters
+    the E-step was run with. ratio: (nnz,) f(d,w) / q(d,w) on X's entries, theta: (n_docs, K) and
+    phi: (n_words, K) those parameters (theta in the products' precision), kept so that the word
+    counts of any rows can be formed later without another E-step (`word_counts`)."""
 
     n_dz: np.ndarray
     n_wz: np.ndarray
     log_likelihood: float
+    ratio: np.ndarray | None = None
+    theta: np.ndarray | None = None
+    phi: np.ndarray | None = None
 
 
 def row_index(X: sp.csr_matrix) -> np.ndarray:
@@ -191,7 +197,17 @@ def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndar
         n_wz = phi * (counts.ratio_matrix(ratio).T @ theta_c)
     else:
         n_wz = np.zeros((0, theta.shape[1]))
-    return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood)
+    return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood, ratio=ratio, theta=theta_c, phi=phi)
+
+
+def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
+    ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
+    stop = X.shape[0] if stop is None else stop
+    first, last = X.indptr[start], X.indptr[stop]
+    R = sp.csr_matrix((expected.ratio[first:last], X.indices[first:last], X.indptr[start:stop + 1] - first),
+                      shape=(stop - start, X.shape[1]))
+    return expected.phi * (R.T @ expected.theta[start:stop])
 
 
 def _flush_tiny(probabilities: np.ndarray) -> np.ndarray:
@@ -218,6 +234,16 @@ def normalise_columns(counts: np.ndarray) -> np.ndarray:
     scale = np.zeros_like(totals)
     np.divide(1.0, totals, out=scale, where=totals > 0)
     return _flush_tiny(counts * scale)
+
+
+def rescale_columns(probabilities: np.ndarray) -> np.ndarray:
+    """Columns of non-negative `probabilities` (already free of tiny entries) scaled to sum to 1,
+    an all-zero column stays zero: normalise_columns without its flush, for columns that only lost
+    entries (every scale is at least 1, so no entry can become subnormal)."""
+    totals = probabilities.sum(axis=0)
+    scale = np.zeros_like(totals)
+    np.divide(1.0, totals, out=scale, where=totals > 0)
+    return probabilities * scale
 
 
 def converged(history: list[float], tol: float) -> bool:
@@ -263,9 +289,10 @@ def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarra
     history: list[float] = []
     counts = None
     for _ in range(max_iter):
-        q, _, r_phi = _row_loop(counts_x, counts_x.cast(theta), phi_c, counts_x.data, gathered)
+        theta_c = counts_x.cast(theta)
+        q, ratio, r_phi = _row_loop(counts_x, theta_c, phi_c, counts_x.data, gathered)
         counts = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])),
-                                log_likelihood=_log_likelihood(X.data, q))
+                                log_likelihood=_log_likelihood(X.data, q), ratio=ratio, theta=theta_c, phi=phi)
         history.append(counts.log_likelihood)
         theta = normalise_rows(counts.n_dz)
         if converged(history, tol):

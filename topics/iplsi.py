@@ -14,6 +14,13 @@ batch pLSI; every later batch of `fold_in` documents updates the model in the pa
    whole window until the relative change of log-likelihood falls below `window_tol` (at most
    `window_max_iter` iterations).
 
+The blocks are the posteriors steps 1-3 already hold, as the paper's step 4 says ("calculated in
+Steps (1)-(3)"): old docs x old words are those of the previous update's last window E-step, its
+word counts less the leaving documents' (`ExpectedCounts` keeps f/q per entry, so their share is
+one small sparse product) and carried through vocabulary remaps by Γ; new docs x old words are
+step 2's last E-step. Assembling them costs no E-step over the window (it used to cost one, as much
+as an EM iteration), so every full-window E-step of an update is an EM iteration of step 4.
+
 Word ids are global (the vocabulary's); p_w_z_ has a row for each, zero for words not in the
 window. A vocabulary update Γ is applied with `remap_words`.
 """
@@ -22,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -29,16 +37,47 @@ from keyplaces.topics.buffer import BufferedWindowModel
 from keyplaces.topics.config import TopicsConfig
 from keyplaces.topics.counts import as_counts, keep_columns, with_n_words
 from keyplaces.topics.em import (
+    ExpectedCounts,
     SparseCounts,
-    e_step,
     fold_in_words,
     normalise_columns,
     normalise_rows,
+    rescale_columns,
     run_em,
+    word_counts,
 )
 from keyplaces.topics.plsi import random_start
 
 logger = logging.getLogger(__name__)
+
+
+def _with_rows(values: np.ndarray, n_rows: int) -> np.ndarray:
+    """(n_rows, K) copy of values (n <= n_rows, K), zero rows appended."""
+    out = np.zeros((n_rows, values.shape[1]))
+    out[: values.shape[0]] = values
+    return out
+
+
+@dataclass
+class _KeptEStep:
+    """The last window E-step of an update, kept for the next update's step 4 (its posteriors of
+    the old documents x old words). expected: the E-step's counts, ratio and parameters; X: the
+    (n_window, n_words) counts it ran on; gamma: (n_words_now, X.shape[1]) sparse composition of
+    the vocabulary remaps applied since (word counts transform linearly: merged words add), None
+    when there were none."""
+
+    expected: ExpectedCounts
+    X: sp.csr_matrix
+    gamma: sp.csr_matrix | None = None
+
+    def remapped(self, gamma: sp.csr_matrix) -> None:
+        """Compose a further remap gamma (n_new, n_old) after the ones held."""
+        if self.gamma is None:
+            earlier = sp.eye(gamma.shape[1], self.X.shape[1], format="csr")
+        else:
+            earlier = sp.vstack([self.gamma, sp.csr_matrix((gamma.shape[1] - self.gamma.shape[0],
+                                                            self.X.shape[1]))], format="csr")
+        self.gamma = (gamma @ earlier).tocsr()
 
 
 class IncrementalPLSI(BufferedWindowModel):
@@ -104,6 +143,7 @@ class IncrementalPLSI(BufferedWindowModel):
             phi = np.asarray(gamma @ phi)
             phi[~self._window_words()] = 0.0
             self.p_w_z_ = normalise_columns(phi)
+            self._last_window_e_step.remapped(gamma)
         self.n_words_ = update.n_words_new
         logger.debug("remapped words %d -> %d (vocabulary version %d)",
                      update.n_words_old, update.n_words_new, update.version)
@@ -141,8 +181,9 @@ class IncrementalPLSI(BufferedWindowModel):
 
     def _initial_fit(self, X: sp.csr_matrix, ids: np.ndarray) -> dict:
         theta, phi = random_start(X, self.n_topics, np.random.default_rng(self.seed))
-        theta, phi, history, _ = run_em(self._counts(X), theta, phi, self.init_max_iter, self.init_tol)
+        theta, phi, history, last = run_em(self._counts(X), theta, phi, self.init_max_iter, self.init_tol)
         self.X_, self.doc_ids_, self.p_z_d_, self.p_w_z_ = X, ids, theta, phi
+        self._last_window_e_step = _KeptEStep(last, X)
         self.window_start_ = 0
         self.log_likelihood_: list[float] = []
         self.updates_: list[dict] = []
@@ -160,17 +201,17 @@ class IncrementalPLSI(BufferedWindowModel):
 
         # Step 1: drop the documents leaving the window and the words only they held.
         n_removed = max(0, X_old.shape[0] + X_batch.shape[0] - self.window)
-        X_old, theta_old = X_old[n_removed:], self.p_z_d_[n_removed:]
+        X_old = X_old[n_removed:]
         old_words = np.asarray(X_old.getnnz(axis=0)).ravel() > 0
         phi[~old_words] = 0.0
-        phi_old = normalise_columns(phi)
+        phi_old = rescale_columns(phi)
         clock.append(time.process_time())
 
         # Step 2: fold in the new documents over the old words, p(w_old|z) fixed.
-        X_new_old_words = keep_columns(X_batch, old_words)
+        new_old_counts = self._counts(keep_columns(X_batch, old_words))
         theta_new = normalise_rows(np.zeros((X_batch.shape[0], K)))
-        theta_new, _, fold_history, _ = run_em(
-            self._counts(X_new_old_words), theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
+        theta_new, _, fold_history, new_block = run_em(
+            new_old_counts, theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
         clock.append(time.process_time())
 
         # Step 3: add the new words with p(d_new|z) fixed (equations 9 and 11).
@@ -186,25 +227,25 @@ class IncrementalPLSI(BufferedWindowModel):
             word_iterations = len(word_history)
         clock.append(time.process_time())
 
-        # Step 4: p(z|w,d) of the blocks old docs x old words and new docs x old words in one
-        # E-step over the window (the new docs x new words entries weighted 0: step 3 gave theirs),
-        # M-step, then EM on the whole window, every E-step on the same cached structure.
-        X_window = sp.vstack([X_old, X_batch], format="csr")
-        window_counts = self._counts(X_window)
-        weights = X_window.data.copy()
-        first_new = X_window.indptr[X_old.shape[0]]
-        weights[first_new:][new_words[X_window.indices[first_new:]]] = 0.0
-        blocks = e_step(window_counts, np.vstack([theta_old, theta_new]), phi_old, weights=weights)
-        n_dz, n_wz = blocks.n_dz, blocks.n_wz
+        # Step 4: p(z|w,d) of the three blocks, none of them a new E-step. Old docs x old words: the
+        # posteriors of the previous update's last window E-step (less the leaving documents' share);
+        # new docs x old words: step 2's last E-step; new docs x new words: step 3's. Then the
+        # M-step, and EM on the whole window.
+        n_dz_old, n_wz = self._kept_old_block(self._last_window_e_step, n_removed, old_words)
+        n_dz = np.vstack([n_dz_old, new_block.n_dz])
+        n_wz += word_counts(new_old_counts.X, new_block)
         if new_word_ids.size:
             n_dz[X_old.shape[0]:] += words_block.n_dz
             n_wz[new_word_ids] += words_block.n_wz
+        X_window = sp.vstack([X_old, X_batch], format="csr")
+        window_counts = self._counts(X_window)
         clock.append(time.process_time())
-        theta, phi, history, _ = run_em(window_counts, normalise_rows(n_dz), normalise_columns(n_wz),
-                                        self.window_max_iter, self.window_tol)
+        theta, phi, history, last = run_em(window_counts, normalise_rows(n_dz), normalise_columns(n_wz),
+                                           self.window_max_iter, self.window_tol)
         clock.append(time.process_time())
 
         self.X_, self.p_z_d_, self.p_w_z_ = X_window, theta, phi
+        self._last_window_e_step = _KeptEStep(last, X_window)
         self.doc_ids_ = np.concatenate([self.doc_ids_[n_removed:], ids])
         self.window_start_ += n_removed
         logger.debug("IpLSI update: -%d docs, +%d docs, +%d words, %d+%d+%d EM iterations",
@@ -214,6 +255,21 @@ class IncrementalPLSI(BufferedWindowModel):
                 "n_new_words": int(new_word_ids.size), "fold_in_iterations": len(fold_history),
                 "word_iterations": word_iterations, "em_history": history,
                 "step_cpu_seconds": np.diff(clock).tolist()}
+
+    def _kept_old_block(self, kept: _KeptEStep, n_removed: int, old_words: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(n_dz (n_old, K), n_wz (n_words_, K)) of the old documents over the old words, from the
+        previous update's last window E-step: its rows of the staying documents, its word counts
+        less those of the n_removed leaving ones, carried through the vocabulary remaps since."""
+        n_wz = kept.expected.n_wz
+        if n_removed:
+            n_wz = n_wz - word_counts(kept.X, kept.expected, 0, n_removed)
+        if kept.gamma is not None:
+            n_wz = np.asarray(kept.gamma @ _with_rows(n_wz, kept.gamma.shape[1]))
+        n_wz = _with_rows(n_wz, self.n_words_)
+        n_wz[~old_words] = 0.0
+        np.maximum(n_wz, 0.0, out=n_wz)  # float32 products: a difference may round below zero
+        return kept.expected.n_dz[n_removed:], n_wz
 
 
 def make_topic_model(config: TopicsConfig, run_seed: int = 0):

@@ -2,8 +2,13 @@
 
 The window's counts X_, its documents' frame ids, p(z|d), p(w|z), the documents still pending (as
 the blocks they were queued in, so the next update stacks exactly the same matrix), the stream
-counters and the update history. The only random choice, the initial fit's start, is drawn from
-the model's seed when the first window fills, so there is no RNG state to keep.
+counters, the update history, and the last window E-step that the next update's step 4 takes its
+old-document posteriors from: its counts, f/q per entry, parameters, the matrix it ran on and the
+vocabulary remap composed since (the metadata says whether there is one: a CSR matrix is saved as
+several arrays, none under its own name). A state saved without the kept E-step gets one E-step
+under the saved parameters, so it continues, though not bit for bit. The only random choice, the
+initial fit's start, is drawn from the model's seed when the first window fills, so there is no
+RNG state to keep.
 """
 
 from __future__ import annotations
@@ -11,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from keyplaces.state import StateArrays, pack_csr, pack_csr_list
-from keyplaces.topics.iplsi import IncrementalPLSI
+from keyplaces.topics.em import ExpectedCounts, e_step
+from keyplaces.topics.iplsi import IncrementalPLSI, _KeptEStep
 
 
 def topic_model_state_arrays(model: IncrementalPLSI) -> tuple[dict[str, np.ndarray], dict]:
@@ -28,7 +34,39 @@ def topic_model_state_arrays(model: IncrementalPLSI) -> tuple[dict[str, np.ndarr
                        "p_w_z": model.p_w_z_})
         meta.update({"window_start": model.window_start_, "log_likelihood": list(model.log_likelihood_),
                      "updates": model.updates_})
+        arrays.update(_kept_e_step_arrays(model._last_window_e_step))
+        meta["kept_e_step"] = {"remapped": model._last_window_e_step.gamma is not None}
     return arrays, meta
+
+
+def _kept_e_step_arrays(kept: _KeptEStep) -> dict[str, np.ndarray]:
+    expected = kept.expected
+    arrays = {"kept_n_dz": expected.n_dz, "kept_n_wz": expected.n_wz, "kept_ratio": expected.ratio,
+              "kept_theta": expected.theta, "kept_phi": expected.phi, "kept_log_likelihood":
+              np.array([expected.log_likelihood])}
+    arrays.update(pack_csr("kept_X", kept.X))
+    if kept.gamma is not None:
+        arrays.update(pack_csr("kept_gamma", kept.gamma))
+    return arrays
+
+
+def _restore_kept_e_step(model: IncrementalPLSI, arrays: StateArrays, meta: dict) -> _KeptEStep:
+    if "kept_e_step" not in meta:  # a state saved before the E-step was kept
+        return _KeptEStep(e_step(model._counts(model.X_), model.p_z_d_, model.p_w_z_), model.X_)
+    K = model.n_topics
+    X = arrays.csr("kept_X")
+    dtype = np.dtype(model.precision)
+    expected = ExpectedCounts(
+        n_dz=arrays.get("kept_n_dz", np.float64, (X.shape[0], K)),
+        n_wz=arrays.get("kept_n_wz", np.float64, (X.shape[1], K)),
+        log_likelihood=float(arrays.get("kept_log_likelihood", np.float64, (1,))[0]),
+        ratio=arrays.get("kept_ratio", dtype, (X.nnz,)), theta=arrays.get("kept_theta", dtype, (X.shape[0], K)),
+        phi=arrays.get("kept_phi", np.float64, (X.shape[1], K)))
+    gamma = arrays.csr("kept_gamma") if meta["kept_e_step"]["remapped"] else None
+    if gamma is not None and (gamma.shape[0] != model.n_words_ or gamma.shape[1] != X.shape[1]):
+        raise arrays.error(f"topic model: the kept E-step's vocabulary remap has shape {gamma.shape}, "
+                           f"expected ({model.n_words_}, {X.shape[1]})")
+    return _KeptEStep(expected, X, gamma)
 
 
 def restore_topic_model(model: IncrementalPLSI, arrays: StateArrays, meta: dict) -> IncrementalPLSI:
@@ -41,7 +79,8 @@ def restore_topic_model(model: IncrementalPLSI, arrays: StateArrays, meta: dict)
     model._pending_ids = list(np.split(ids, np.cumsum(lengths)[:-1])) if len(lengths) else []
     if any(len(i) != block.shape[0] for i, block in zip(model._pending_ids, model._pending)):
         raise arrays.error("topic model: pending documents and their ids differ in number")
-    for name in ("X_", "doc_ids_", "p_z_d_", "p_w_z_", "window_start_", "log_likelihood_", "updates_"):
+    for name in ("X_", "doc_ids_", "p_z_d_", "p_w_z_", "window_start_", "log_likelihood_", "updates_",
+                 "_last_window_e_step"):
         if hasattr(model, name):
             delattr(model, name)
     if meta["fitted"]:
@@ -54,4 +93,5 @@ def restore_topic_model(model: IncrementalPLSI, arrays: StateArrays, meta: dict)
         model.window_start_ = int(meta["window_start"])
         model.log_likelihood_ = [float(v) for v in meta["log_likelihood"]]
         model.updates_ = [dict(u) for u in meta["updates"]]
+        model._last_window_e_step = _restore_kept_e_step(model, arrays, meta)
     return model
