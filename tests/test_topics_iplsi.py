@@ -311,3 +311,19 @@ def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap)
     np.testing.assert_array_equal(resumed.p_z_d_, uninterrupted.p_z_d_)
     np.testing.assert_array_equal(resumed.p_w_z_, uninterrupted.p_w_z_)
     assert resumed.log_likelihood_ == uninterrupted.log_likelihood_
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_window_em_from_the_kept_blocks_never_decreases_the_log_likelihood(stream, precision):
+    # Step 4 starts from the M-step of the kept blocks; each of its E-steps must then raise the
+    # window's log-likelihood (15 iterations forced by a tolerance EM cannot meet). float32
+    # products perturb each q(d,w) by ~1e-7 relative, hence the 1e-9 relative slack there.
+    model = feed(IncrementalPLSI(5, window=300, fold_in=50, window_max_iter=15, window_tol=1e-15,
+                                 precision=precision, seed=0), stream.X)
+    slack = 0.0 if precision == "float64" else 1e-9
+    fold_ins = [u for u in model.updates_ if u["kind"] == "fold_in"]
+    assert len(fold_ins) == (stream.X.shape[0] - 300) // 50
+    for update in fold_ins:
+        history = np.array(update["em_history"])
+        assert history.size == 15
+        assert np.all(np.diff(history) >= -slack * np.abs(history[1:])), update
