@@ -53,7 +53,7 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 
 # Columns in table order; the timing ones differ between runs of the same job.
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
-           "places_covered", "places", "ari", "nmi", "loops_accepted", "loops_rejected", "loop_precision",
+           "places_covered", "places", "ari", "nmi", "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision",
            "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m",
            "ate_optimised_m", "kitti_t_err_percent", "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
@@ -200,6 +200,8 @@ def run_figures(report: dict | None, summary: dict) -> dict:
            "wall_time_s": summary.get("wall_time_s")}
     if truth.get("segmentation"):
         out["ari"], out["nmi"] = truth["segmentation"]["ari"], truth["segmentation"]["nmi"]
+    if truth.get("segmentation_in_view"):
+        out["ari_in_view"] = truth["segmentation_in_view"]["ari"]
     if report is not None:
         trajectory = report.get("trajectories", {}).get("trajectory", {})
         out["ate_optimised_m"] = trajectory.get("ate_m", {}).get("rmse", out["ate_optimised_m"])
@@ -269,12 +271,15 @@ def _run_job(job: dict) -> list[dict]:
                         "revisit_recall", "pr_average_precision", "ate_optimised_m"):
                 row[key] = None  # the baseline only selects frames; no loop closure runs over them
             row["note"] = (note + "; " if note else "") + "selection metrics only, from the frames of ours"
-            row["ari"] = row["nmi"] = None
+            row["ari"] = row["nmi"] = row["ari_in_view"] = None
             if seq.gt_place_labels is not None:
                 from keyplaces.evaluation import segmentation_scores
 
-                scores = segmentation_scores(nearest_selected_labels(n, selected), seq.gt_place_labels)
+                labels = nearest_selected_labels(n, selected)
+                scores = segmentation_scores(labels, seq.gt_place_labels)
                 row["ari"], row["nmi"] = scores["ari"], scores["nmi"]
+                if seq.gt_view_labels is not None:
+                    row["ari_in_view"] = segmentation_scores(labels, seq.gt_view_labels)["ari"]
         else:
             selected = ours
         row.update(selection_figures(selected, n, seq.gt_poses, seq.gt_place_labels,
@@ -400,7 +405,7 @@ def bench_table(rows: list[dict]):
     table = Table(title="keyplaces bench")
     headers = [("sequence", "sequence"), ("configuration", "configuration"), ("key_places", "key-places"),
                ("kept_percent", "kept %"), ("coverage_percent", "coverage %"), ("places_covered", "places"),
-               ("ari", "ARI"), ("nmi", "NMI"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
+               ("ari", "ARI"), ("nmi", "NMI"), ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
                ("loop_recall", "loop rec"),
                ("pr_average_precision", "PR AP"), ("ate_optimised_m", "ATE opt m"),
                ("ate_odometry_m", "ATE odo m"), ("map_memory_bytes", "map MB"), ("ms_per_frame", "ms/frame")]

@@ -252,6 +252,8 @@ def evaluate_against_ground_truth(seq: Sequence, system: MappingSystem, odometry
     if seq.gt_place_labels is not None:
         labels = system.frame_place_labels(np.arange(len(seq)))
         out["segmentation"] = segmentation_scores(labels, seq.gt_place_labels)
+        if seq.gt_view_labels is not None:
+            out["segmentation_in_view"] = segmentation_scores(labels, seq.gt_view_labels)
     return out
 
 

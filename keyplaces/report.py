@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from keyplaces.evaluation.errors import EvaluationError
+from keyplaces.evaluation.report import segmentation_rows
 from keyplaces.evaluation.results_folder import (evaluate_results_folder, ground_truth_in_folder, read_json_file,
                                                  read_keyplaces, read_loop_candidates, read_yaml_file)
 from keyplaces.results import atomic_write_text
@@ -253,8 +254,7 @@ def summary_rows(summary: dict, evaluation: dict | None) -> list[list]:
             ["vocabulary words", (summary.get("vocabulary") or {}).get("words")],
             ["map memory (MB)", None if summary.get("map_memory_bytes") is None else summary["map_memory_bytes"] / 2**20],
             ["wall time (s)", summary.get("wall_time_s")]]
-    if truth.get("segmentation"):
-        rows.append(["segmentation ARI / NMI", f"{truth['segmentation']['ari']:.3f} / {truth['segmentation']['nmi']:.3f}"])
+    rows += [list(row) for row in segmentation_rows(truth)]
     for name, result in ((evaluation or {}).get("trajectories") or {}).items():
         rows.append([f"ATE rmse {name} (m)", result["ate_m"]["rmse"]])
         rows.append([f"RPE trans rmse {name} (m)", result["rpe"]["translation_m"]["rmse"]])

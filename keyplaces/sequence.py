@@ -17,7 +17,8 @@ class Sequence(ABC):
     Subclasses set `name`, `format_name`, `calibration` and `timestamps` ((N,) float64 seconds,
     strictly increasing), and implement `_load(i)`. `gt_poses` is (N, 4, 4) float64 `T_w_c` of
     the left camera in the frame of the first ground-truth camera, or None. `gt_place_labels` is
-    (N,) int64, or None.
+    (N,) int64, or None. `gt_view_labels` (N,) int64, or None: the place the camera is looking at
+    where that differs from the one it stands in (the synthetic world's area filling most of the view).
     """
 
     name: str
@@ -26,6 +27,7 @@ class Sequence(ABC):
     timestamps: np.ndarray
     gt_poses: np.ndarray | None = None
     gt_place_labels: np.ndarray | None = None
+    gt_view_labels: np.ndarray | None = None
     source: str = ""
 
     def __len__(self) -> int:
@@ -82,6 +84,7 @@ class SequenceView(Sequence):
         self.timestamps = base.timestamps[indices]
         self.gt_poses = None if base.gt_poses is None else base.gt_poses[indices]
         self.gt_place_labels = None if base.gt_place_labels is None else base.gt_place_labels[indices]
+        self.gt_view_labels = None if base.gt_view_labels is None else base.gt_view_labels[indices]
 
     def _load(self, i: int) -> Frame:
         frame = self.base[int(self.indices[i])]

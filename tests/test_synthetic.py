@@ -164,3 +164,20 @@ def test_sensor_noise_and_exposure_change_images_but_not_geometry():
     diff = b.left.astype(float) - a.left.astype(float)
     assert 2.0 < diff.std() < 40.0
     assert noisy[10].left.tobytes() == b.left.tobytes()
+
+
+def test_view_labels_name_the_area_ahead_just_before_the_camera_enters_it():
+    seq = SyntheticSequence(SyntheticConfig(width=160, height=120, laps=2))
+    place, view = seq.gt_place_labels, seq.gt_view_labels
+    assert view.shape == place.shape and view.dtype == np.int64
+    assert 0.6 <= np.mean(view == place) < 1.0
+    for i in np.flatnonzero(view != place):
+        ahead = place[i : i + 16]
+        # the camera is looking into the area it enters within 15 frames (~3 m), or the route ends first
+        assert view[i] in ahead or i + 16 > len(place), i
+    middle = np.flatnonzero((place == np.roll(place, 20)) & (place == np.roll(place, -20)))
+    for i in middle[:: max(1, len(middle) // 10)]:
+        pixels = seq.renderer.area_in_view(*seq.track[i])
+        assert pixels[place[i]] > 0.5 * pixels.sum()
+    static = SyntheticSequence(SyntheticConfig(route="static", frames=5, width=64, height=48))
+    assert static.gt_view_labels is None

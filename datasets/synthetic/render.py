@@ -205,6 +205,39 @@ class Renderer:
         return image, depth, ground_x
 
 
+    def area_in_view(self, x: float, z: float, yaw: float, height_m: float, stride: int = 8) -> np.ndarray:
+        """(n_areas,) int64 pixels of each area's surfaces in the view of a camera placed as in
+        `render`, counted on every `stride`-th row and column: a wall pixel belongs to its face's
+        area, a floor or ceiling pixel to the area of the ground point under it; sky and surfaces
+        outside every area are not counted. The area filling most of the view is the place an
+        appearance-only method can tell the frame belongs to (the camera sees the next area before
+        it enters it)."""
+        world = self.world
+        right = np.array([np.cos(yaw), -np.sin(yaw)])
+        forward = np.array([np.sin(yaw), np.cos(yaw)])
+        origin = np.array([x, z])
+        direction = self.x_over_z[::stride, None] * right[None] + forward[None]
+        t_col, face, _ = self.cast_columns(origin, direction, self.visible_walls(origin, forward, right))
+        yv = self.y_over_z[::stride]
+        below = yv > 0
+        plane_height = np.where(below, height_m, world.wall_height_m - height_m)
+        with np.errstate(divide="ignore"):
+            t_row = np.where(yv != 0, plane_height / np.abs(yv), np.inf)
+        t_row = np.where(below | world.has_ceiling, t_row, np.inf)
+        wall_px = t_col[None, :] < t_row[:, None]
+        if not world.has_ceiling:  # above a face's top is sky
+            wall_top = self.walls.height[face] - height_m
+            wall_px &= yv[:, None] * t_col[None, :] >= -wall_top[None, :]
+        wall_area = np.where(np.isfinite(t_col), self.walls.area[face], -1)
+        areas = np.broadcast_to(wall_area[None, :], wall_px.shape).copy()
+        plane_px = ~wall_px & np.isfinite(t_row)[:, None]
+        rows, cols = np.nonzero(plane_px)
+        ground = origin[None, :] + t_row[rows, None] * direction[cols]
+        areas[rows, cols] = world.area_at(ground[:, 0], ground[:, 1])
+        areas[~wall_px & ~plane_px] = -1
+        counted = areas[areas >= 0]
+        return np.bincount(counted, minlength=world.n_areas).astype(np.int64)
+
 def _wrap(values: np.ndarray, period: np.float32) -> np.ndarray:
     """values modulo period, in [0, period) (numpy's float mod is several times slower)."""
     out = values - np.floor(values * (np.float32(1.0) / period)) * period

@@ -58,6 +58,8 @@ class SyntheticSequence(Sequence):
     gt_poses: (N, 4, 4) float64 T_w_c of the left camera relative to the first one. gt_place_labels:
     (N,) int64, the area holding the camera centre (office; trajectory: the town block) or the
     time-of-day phase (static: lighting.PHASE_NAMES); `area_labels` (N,) int64 is always the area.
+    gt_view_labels: (N,) int64, the area whose surfaces fill most of the view (`Renderer.area_in_view`):
+    the camera sees the next area 2-3 m before it enters it (None for the static camera).
     Trajectory route: the camera drives the file's poses kept level (x, z and yaw; the small
     pitch, roll and height changes are dropped), so gt_poses are the rendered level poses, not the
     file's; `file_indices` (N,) int64 are the file's pose numbers of the frames. `Frame.depth_m` is the left camera's ground-truth z-depth, (H, W) float32 metres, 0
@@ -107,10 +109,21 @@ class SyntheticSequence(Sequence):
             self.gt_place_labels = lighting.time_of_day_phase(self.clock_h)
         else:
             self.gt_place_labels = self.area_labels
+            self.gt_view_labels = self._view_labels()
         self.gains = (lighting.exposure_gain(self.timestamps, config.exposure_jitter, config.seed)
                       if config.exposure_jitter > 0 else np.ones(len(self.track)))
         x_min, _, x_max, _ = self.world.extent
         self._x_mid = (x_min + x_max) / 2
+
+    def _view_labels(self) -> np.ndarray:
+        """(N,) int64 area filling most of each frame's view; the camera's own area where no
+        surface of any area is in view."""
+        labels = self.area_labels.copy()
+        for i, row in enumerate(self.track):
+            pixels = self.renderer.area_in_view(*row)
+            if pixels.any():
+                labels[i] = int(pixels.argmax())
+        return labels
 
     def _drive_trajectory(self, config: SyntheticConfig) -> None:
         """World, track and timestamps of the trajectory route: the town is built along the file's whole

@@ -111,8 +111,8 @@ def run_summary_table(summary: dict) -> Table:
     if recall.get("recall") is not None:
         table.add_row("loop recall (revisiting key-places)",
                       f"{_percent(recall['recall'])} ({recall['closed']} / {recall['revisiting_key_places']})")
-    if truth.get("segmentation"):
-        table.add_row("segmentation ARI / NMI", f"{truth['segmentation']['ari']:.3f} / {truth['segmentation']['nmi']:.3f}")
+    for name, value in segmentation_rows(truth):
+        table.add_row(name, value)
     for stage, stats in (summary.get("time_per_stage") or {}).items():
         per_frame = 1e3 * stats["total_s"] / frames if frames else None
         table.add_row(f"{stage}", f"{_fmt(per_frame, 3)} ms/frame")
@@ -124,3 +124,13 @@ def run_summary_table(summary: dict) -> Table:
     if summary.get("wall_time_s") is not None:
         table.add_row("wall time", f"{summary['wall_time_s']:.1f} s")
     return table
+
+
+def segmentation_rows(truth: dict) -> list[tuple[str, str]]:
+    """(label, "ARI / NMI") rows of a summary's ground-truth segmentation scores: against the place
+    the camera is in, and against the area in view where the sequence has those labels."""
+    rows = []
+    for key, name in (("segmentation", "segmentation ARI / NMI"), ("segmentation_in_view", "  against the area in view")):
+        if truth.get(key):
+            rows.append((name, f"{truth[key]['ari']:.3f} / {truth[key]['nmi']:.3f}"))
+    return rows
