@@ -55,11 +55,6 @@ class TrackingConfig(StrictModel):
     max_jump_deg: float = Field(45.0, gt=0.0)
     align_tracks: bool = Field(True, description="move tracked keypoints to sub-pixel positions by KLT from the "
                                "landmark's observation in the previous frame")
-    align_magnified: bool = Field(False, description="scale the previous observation's patch by the magnification "
-                                  "the landmark's depths predict before that alignment (translation-only KLT on a "
-                                  "magnified patch drifts a fraction of a pixel per frame, adding up along a track); "
-                                  "measured on 400 synthetic frames without the anchor check: slid observations 6.3% "
-                                  "-> 4.2%, but more small jumps, agreement 89.7% -> 90.3% only, so off")
     alignment_window_px: int = Field(7, ge=5, description="KLT window of that alignment")
     max_alignment_px: float = Field(1.5, gt=0.0, description="an alignment moving a detection farther than this "
                                     "(times its scale) is not used")

@@ -35,7 +35,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from keyplaces.errors import DatasetError
-from keyplaces.slam.alignment import align_magnified
 from keyplaces.slam.bundle_adjustment import LocalBundleAdjuster
 from keyplaces.slam.config import FrontEndConfig
 from keyplaces.slam.covisibility import CovisibilityGraph
@@ -307,8 +306,7 @@ class FrontEnd:
                               "pose jumped away from the motion prediction")
         # A second, narrower search around the measured pose finds the landmarks the prediction missed.
         matches = search(estimate.T_c_w, max(cfg.search_radius_px * 0.5, 4.0))
-        aligned = self._align_to_previous(frame, features, ids[matches.landmark_rows], matches.keypoint_ids,
-                                          positions[matches.landmark_rows], estimate.T_c_w)
+        aligned = self._align_to_previous(frame, features, ids[matches.landmark_rows], matches.keypoint_ids)
         if not aligned.all():
             matches = Matches(matches.landmark_rows[aligned], matches.keypoint_ids[aligned])
         kp_ids = matches.keypoint_ids
@@ -412,13 +410,11 @@ class FrontEnd:
         return np.where(z > 0, np.linalg.norm(uv - keypoints, axis=1), np.inf)
 
     def _align_to_previous(self, frame: Frame, features: Features, landmark_ids: np.ndarray,
-                           kp_ids: np.ndarray, points_w: np.ndarray, T_c_w: np.ndarray) -> np.ndarray:
-        """Sub-pixel positions for the tracked keypoints kp_ids (M,) of landmarks landmark_ids (M,) at
-        points_w (M, 3), this frame at T_c_w: each detection is moved to where KLT carries the
-        landmark's last observation (in one of the last few frames) into this frame, starting from
-        the detection, so that a track follows one image point rather than re-detected,
-        pixel-quantised corners. With tracking.align_magnified the previous patch is first scaled by
-        the magnification the landmark's depths in the two frames predict (keyplaces.slam.alignment).
+                           kp_ids: np.ndarray) -> np.ndarray:
+        """Sub-pixel positions for the tracked keypoints kp_ids (M,) of landmarks landmark_ids (M,):
+        each detection is moved to where pyramidal KLT carries the landmark's last followed keypoint
+        (in one of the last few frames) into this frame, starting from the detection, so that a track
+        follows one image point rather than re-detected, pixel-quantised corners.
 
         Returns (M,) bool: False where KLT failed or moved the detection farther than
         max_alignment_px times its scale (the detection is then another corner than the track's:
@@ -429,7 +425,6 @@ class FrontEnd:
             return keep
         landmarks = self.store.landmarks
         last_seen = np.array([landmarks[lm_id].last_seen for lm_id in landmark_ids.tolist()], np.int64)
-        z_now = transform(T_c_w, points_w)[:, 2]
         w = cfg.alignment_window_px
         for index, image in self._recent_left.items():
             rows = np.flatnonzero(last_seen == index)
@@ -437,28 +432,16 @@ class FrontEnd:
                 continue
             prev_xy = np.array([landmarks[int(landmark_ids[k])].last_keypoint for k in rows], np.float32)
             detected = features.keypoints[kp_ids[rows]]
-            if cfg.align_magnified and index in self._frame_refs:
-                z_prev = transform(invert(self._pose_of(index)), points_w[rows])[:, 2]
-                magnification = np.where((z_now[rows] > 1e-3) & (z_prev > 1e-3), z_prev / np.maximum(z_now[rows], 1e-3),
-                                         1.0)
-                moved, status = align_magnified(image, frame.left, prev_xy, detected,
-                                                np.clip(magnification, 0.5, 2.0), w)
-            else:
-                moved, status, _ = cv2.calcOpticalFlowPyrLK(
-                    image, frame.left, prev_xy.reshape(-1, 1, 2), detected.reshape(-1, 1, 2).copy(), winSize=(w, w),
-                    maxLevel=0, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.01),
-                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-                moved, status = moved.reshape(-1, 2), status.ravel() == 1
+            moved, status, _ = cv2.calcOpticalFlowPyrLK(
+                image, frame.left, prev_xy.reshape(-1, 1, 2), detected.reshape(-1, 1, 2).copy(), winSize=(w, w),
+                maxLevel=0, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.01),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            moved, status = moved.reshape(-1, 2), status.ravel() == 1
             shift = np.linalg.norm(moved - detected, axis=1)
             ok = status & (shift <= cfg.max_alignment_px * features.scales[kp_ids[rows]])
             features.keypoints[kp_ids[rows[ok]]] = moved[ok]
             keep[rows[~ok]] = not cfg.drop_misaligned
         return keep
-
-    def _pose_of(self, index: int) -> np.ndarray:
-        """T_w_c (4, 4) of a processed frame under the current keyframe poses."""
-        kf_id, T_ref_c, _ = self._frame_refs[index]
-        return (self.keyframes[kf_id].T_w_c if kf_id is not None and kf_id in self.keyframes else np.eye(4)) @ T_ref_c
 
     def _keyframe_reason(self, index, landmark_ids, features, T_w_c) -> str | None:
         ref = self._last_keyframe
