@@ -30,7 +30,10 @@ class TopicsConfig(StrictModel):
     fold_in_max_iter: int = Field(10, ge=1, description="EM iterations of steps 2 and 3 (new documents, new words)")
     fold_in_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending steps 2 and 3")
     window_max_iter: int = Field(5, ge=1, description="EM iterations on the window in step 4 (the paper: 5-15; "
-                                 "warm-started, K <= 10 converges in 2-5, larger K keeps creeping)")
+                                 "warm-started, K <= 10 converges in 2-5, larger K keeps creeping). Capped at 1 "
+                                 "or 2 a fold-in costs about half, but the places suffer: benchmarks/topics.py "
+                                 "ARI at K=20/10k words 0.83 -> 0.78, and the synthetic run's segmentation "
+                                 "ARI 0.266 -> 0.259 (1) / 0.188 (2)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
