@@ -239,7 +239,7 @@ def times_table(summary: dict, config: dict, name: str) -> str:
     rows = [[f"{k} (paper)", *v] for k, v in PAPER_TIMES_S.items()]
     rows.append([f"{name} (ours, window {ours['window']}, fold-in {ours['fold_in']})", ours["initial_s"],
                  ours["window_update_s"]])
-    note = (f'<p class="note">paper: {html.escape(PAPER_TIMES_SETUP)}. Ours: Python IpLSI + DBSCAN, '
+    note = (f'<p class="note">paper: {html.escape(PAPER_TIMES_SETUP)}. Ours: Python IpLSI + HDBSCAN, '
             f'{html.escape(ours["source"])}; measured on the machine that ran it.</p>')
     return html_table(["", "initial (s)", "window update (s)"], rows, {len(rows) - 1}) + note
 

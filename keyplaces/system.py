@@ -6,7 +6,7 @@
 2. the vocabulary takes the ended tracks and indexes the frame into a bag of words; when that
    triggers a vocabulary update, Γ is carried into the topic model and the key-place map
    re-indexes its stored keyframes;
-3. the bag is a document for IpLSI; when a fold-in completes, DBSCAN over the window's p(z|d)
+3. the bag is a document for IpLSI; when a fold-in completes, clustering the window's p(z|d)
    may select key-places;
 4. keyframes enter the pose graph once they leave the bundle-adjustment window (their relative
    pose is final then); each new key-place becomes a map entry whose representative keyframe is

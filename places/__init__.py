@@ -1,4 +1,4 @@
-"""Place stage: DBSCAN classes over topic mixtures and key-place selection."""
+"""Place stage: density-clustered classes over topic mixtures (HDBSCAN, or the paper's DBSCAN) and key-place selection."""
 
 from keyplaces.places.config import PlacesConfig
 from keyplaces.places.discovery import (

@@ -1,8 +1,18 @@
 """Place discovery: DBSCAN over the window's p(z|d), contiguous classes, key-place selection.
 
 Each update clusters the window's documents by their topic mixture with DBSCAN (scikit-learn,
-Euclidean, Eps and MinPts). A DBSCAN cluster is not yet a place: the same mixture can come back
-later in the window (a revisit, or noise in between). Classes are therefore contiguous blocks:
+Euclidean, Eps and MinPts), as the paper does, or with HDBSCAN (`clustering="hdbscan"`).
+
+Why HDBSCAN is offered: the camera's topic mixture changes gradually from one area to the next, and
+a single Eps that keeps a sparse area's frames together also chains two neighbouring areas through
+the frames between them into one cluster. HDBSCAN is DBSCAN over every Eps at once, keeping each
+cluster at the density where it is most stable, so a bridge of transition frames no longer merges
+two areas. Measured on the default synthetic world, replaying the system's recorded bags (K=10,
+MinPts 5): the frames' classes, each labelled by its majority area in view, reach an ARI of
+0.70 against the area in view with HDBSCAN (min_cluster_size 10), 0.40 with DBSCAN (Eps 0.1).
+
+A cluster is not yet a place: the same mixture can come back later in the window (a revisit, or
+noise in between). Classes are therefore contiguous blocks:
 
 1. runs of consecutive frames with the same DBSCAN label are formed;
 2. a run of noise frames (label -1) at most `max_noise_gap` long whose neighbours on both sides
@@ -32,7 +42,7 @@ from keyplaces.places.config import PlacesConfig
 from keyplaces.places.keyplace import KeyPlace
 from keyplaces.topics.errors import TopicInputError
 from scipy.sparse.csgraph import connected_components
-from sklearn.cluster import DBSCAN
+from sklearn.cluster import DBSCAN, HDBSCAN
 
 logger = logging.getLogger(__name__)
 
@@ -101,9 +111,15 @@ class PlaceDiscovery:
 
     def __init__(self, eps: float = 0.1, min_pts: int = 5, selection_offset: int = 1,
                  region_width: int = 50, max_noise_gap: int = 3, min_class_frames: int | None = None,
-                 mode: str = "spatial"):
+                 mode: str = "spatial", clustering: str = "hdbscan", min_cluster_size: int = 10):
         if mode not in ("spatial", "temporal"):
             raise ValueError(f"mode must be 'spatial' or 'temporal', got {mode!r}")
+        if clustering not in ("dbscan", "hdbscan"):
+            raise ValueError(f"clustering must be 'dbscan' or 'hdbscan', got {clustering!r}")
+        if min_cluster_size < 2:
+            raise ValueError(f"min_cluster_size must be at least 2, got {min_cluster_size}")
+        self.clustering = clustering
+        self.min_cluster_size = min_cluster_size
         self.eps = eps
         self.min_pts = min_pts
         self.selection_offset = selection_offset
@@ -141,22 +157,31 @@ class PlaceDiscovery:
         if doc_ids.size == 0:
             self._last = None
             return []
-        if doc_ids.size >= self.min_pts:
-            dbscan = DBSCAN(eps=self.eps, min_samples=self.min_pts, algorithm="brute").fit(p_z_d).labels_
-        else:
-            dbscan = np.full(doc_ids.size, NOISE)
-        classes = contiguous_classes(dbscan, self.max_noise_gap, self.min_class_frames)
-        self.dbscan_labels_, self.classes_, self.doc_ids_ = dbscan, classes, doc_ids
+        clusters = self._cluster(p_z_d)
+        classes = contiguous_classes(clusters, self.max_noise_gap, self.min_class_frames)
+        self.dbscan_labels_, self.classes_, self.doc_ids_ = clusters, classes, doc_ids
         self._last = (p_z_d, doc_ids, window_start, counts, window_index)
         if classes.max(initial=NOISE) == NOISE:
-            logger.info("window %d: DBSCAN left all %d documents as noise; no key-place",
-                        window_index, doc_ids.size)
+            logger.info("window %d: %s left all %d documents as noise; no key-place",
+                        window_index, self.clustering.upper(), doc_ids.size)
             return []
         region_start = 0 if window_start == 0 else self.selection_offset
         selected = self._select(classes, p_z_d, doc_ids, counts, window_index,
                                 lambda first: region_start <= first < self.selection_offset + self.region_width)
         self._carry_labels(classes, doc_ids)
         return selected
+
+    def _cluster(self, p_z_d: np.ndarray) -> np.ndarray:
+        """(n,) int64 cluster label of each document (-1 noise) by the configured clustering."""
+        n = len(p_z_d)
+        if self.clustering == "hdbscan":
+            if n < max(self.min_cluster_size, self.min_pts):
+                return np.full(n, NOISE, dtype=np.int64)
+            return HDBSCAN(min_cluster_size=self.min_cluster_size, min_samples=self.min_pts,
+                           copy=True).fit(p_z_d).labels_.astype(np.int64)
+        if n < self.min_pts:
+            return np.full(n, NOISE, dtype=np.int64)
+        return DBSCAN(eps=self.eps, min_samples=self.min_pts, algorithm="brute").fit(p_z_d).labels_.astype(np.int64)
 
     def finish(self) -> list[KeyPlace]:
         """At the end of the stream: select the last window's classes that begin after the region."""
@@ -281,4 +306,5 @@ def make_place_discovery(config: PlacesConfig, fold_in: int) -> PlaceDiscovery:
                           selection_offset=config.selection_offset,
                           region_width=config.region_width or fold_in,
                           max_noise_gap=config.max_noise_gap, min_class_frames=config.min_class_frames,
-                          mode=config.mode)
+                          mode=config.mode, clustering=config.clustering,
+                          min_cluster_size=config.min_cluster_size)

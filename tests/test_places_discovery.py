@@ -29,10 +29,10 @@ def route():
     return stream, visits
 
 
-@pytest.fixture(scope="module")
-def discovered(route):
+@pytest.fixture(scope="module", params=["hdbscan", "dbscan"])
+def discovered(route, request):
     stream, _ = route
-    discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=50)
+    discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=50, clustering=request.param)
     key_places = discover_over_stream(stream.X, IncrementalPLSI(6, window=500, fold_in=50, seed=0),
                                       discovery)
     return discovery, key_places
@@ -55,7 +55,8 @@ def test_classes_match_the_planted_places(route, discovered):
     labels = discovery.frame_labels()
     assert labels.size == stream.X.shape[0]
     assert adjusted_rand_score(visits, labels) >= 0.9
-    assert np.mean(labels == -1) <= 0.1
+    # HDBSCAN also leaves a visit's sparsest frames as noise (13 % here), DBSCAN at Eps 0.2 none
+    assert np.mean(labels == -1) <= (0.15 if discovery.clustering == "hdbscan" else 0.1)
     grouped = discovery.grouped_frame_labels()
     assert adjusted_rand_score(stream.place_labels, grouped) >= 0.6
 
