@@ -36,6 +36,7 @@ from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
 WINDOW, FOLD_IN = 500, 50
 FRAMES_PER_PLACE = 40
+PLACES = {"min_pts": 5, "region_width": FOLD_IN, "clustering": "hdbscan"}  # --clustering sets the last
 
 
 def _visits(labels: np.ndarray) -> np.ndarray:
@@ -46,7 +47,7 @@ def _visits(labels: np.ndarray) -> np.ndarray:
 def timed_stream(model, X: np.ndarray, eps: float) -> dict:
     """Feed X to a sliding-window topic model 50 documents at a time, DBSCAN + selection after
     each window; CPU ms of the initial window, of each fold-in and of each discovery update."""
-    discovery = PlaceDiscovery(eps=eps, min_pts=5, region_width=FOLD_IN)
+    discovery = PlaceDiscovery(eps=eps, **PLACES)
     fold_in_ms, places_ms = [], []
     t0 = time.process_time()
     model.partial_fit(X[:WINDOW])
@@ -114,7 +115,7 @@ def peer_comparison(n_topics: int = 6, seed: int = 7) -> list[dict]:
     rows = []
     for name, model in (("IpLSI (ours)", make_topic_model(TopicsConfig(n_topics=n_topics), 0)),
                         ("sklearn online LDA", make_topic_model(TopicsConfig(n_topics=n_topics, model="lda"), 0))):
-        discovery = PlaceDiscovery(eps=0.2, min_pts=5, region_width=FOLD_IN)
+        discovery = PlaceDiscovery(eps=0.2, **PLACES)
         t0 = time.process_time()
         discover_over_stream(stream.X, model, discovery)
         seconds = time.process_time() - t0
@@ -134,7 +135,7 @@ def synthetic_end_to_end(stride: int, n_topics: int, eps: float, figure: str | N
     front = build_front_end(FrontEndConfig(), sequence.calibration, 0)
     vocab = build_vocabulary(VocabularyConfig(), "orb", 0)
     model = IncrementalPLSI(n_topics, window=WINDOW, fold_in=FOLD_IN, seed=0)
-    discovery = PlaceDiscovery(eps=eps, min_pts=5, region_width=FOLD_IN)
+    discovery = PlaceDiscovery(eps=eps, **PLACES)
     frame_ids, area_of_frame, snapshots, fold_in_ms, remaps = [], {}, [], [], 0
     n_frames = 0
 
@@ -218,11 +219,13 @@ def main() -> None:
     parser.add_argument("--synthetic", action="store_true", help="only the end-to-end synthetic run")
     parser.add_argument("--stride", type=int, default=1)
     parser.add_argument("--topics", type=int, default=10)
-    parser.add_argument("--eps", type=float, default=0.2)
+    parser.add_argument("--eps", type=float, default=0.2, help="DBSCAN's Eps (and the place groups' chaining radius)")
+    parser.add_argument("--clustering", choices=("hdbscan", "dbscan"), default="hdbscan")
     parser.add_argument("--figure", default=None)
     parser.add_argument("--window-max-iter", type=int, default=None,
                         help="IpLSI step 4 window EM iterations at most (default: TopicsConfig's)")
     args = parser.parse_args()
+    PLACES["clustering"] = args.clustering
     if args.synthetic:
         synthetic_end_to_end(args.stride, args.topics, args.eps, args.figure)
         return
@@ -232,7 +235,8 @@ def main() -> None:
     print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
           f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
           f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
-          f"{config.fold_in_max_iter}; E-step products in {config.precision}; DBSCAN Eps {args.eps}, MinPts 5")
+          f"{config.fold_in_max_iter}; E-step products in {config.precision}; places by {args.clustering.upper()}, "
+          f"MinPts 5" + (f", Eps {args.eps}" if args.clustering == "dbscan" else ""))
     header = ("K", "words", "nnz/doc", "init_ms", "init_iter", "fold_med_ms", "fold_max_ms", "win_iter_med",
               "places_med_ms", "places_max_ms", "ARI", "lda_init_ms", "lda_fold_med_ms", "lda_fold_max_ms", "lda_ARI")
     print(" ".join(f"{h:>15}" for h in header), flush=True)
