@@ -177,7 +177,10 @@ class PlaceDiscovery:
         if self.clustering == "hdbscan":
             if n < max(self.min_cluster_size, self.min_pts):
                 return np.full(n, NOISE, dtype=np.int64)
-            return HDBSCAN(min_cluster_size=self.min_cluster_size, min_samples=self.min_pts,
+            # Exact either way; a tree search pays below ~20 dimensions (500 documents: 5.0 against
+            # 7.5 ms at K=10, 12.3 against 7.3 ms at K=50, one thread).
+            algorithm = "brute" if p_z_d.shape[1] >= 20 else "auto"
+            return HDBSCAN(min_cluster_size=self.min_cluster_size, min_samples=self.min_pts, algorithm=algorithm,
                            copy=True).fit(p_z_d).labels_.astype(np.int64)
         if n < self.min_pts:
             return np.full(n, NOISE, dtype=np.int64)
