@@ -3,7 +3,7 @@
 Each update clusters the window's documents by their topic mixture with DBSCAN (scikit-learn,
 Euclidean, Eps and MinPts), as the paper does, or with HDBSCAN (`clustering="hdbscan"`).
 
-Why HDBSCAN is offered: the camera's topic mixture changes gradually from one area to the next, and
+Why HDBSCAN is the default: the camera's topic mixture changes gradually from one area to the next, and
 a single Eps that keeps a sparse area's frames together also chains two neighbouring areas through
 the frames between them into one cluster. HDBSCAN is DBSCAN over every Eps at once, keeping each
 cluster at the density where it is most stable, so a bridge of transition frames no longer merges
@@ -102,10 +102,11 @@ def contiguous_classes(cluster_labels: np.ndarray, max_noise_gap: int, min_class
 
 
 class PlaceDiscovery:
-    """DBSCAN place discovery and key-place selection over IpLSI's sliding window.
+    """Place discovery (HDBSCAN or DBSCAN classes) and key-place selection over IpLSI's sliding window.
 
     Learned state: key_places_ (every KeyPlace selected so far, in order), n_windows_,
-    dbscan_labels_ and classes_ ((n_window,) int64, of the last window), doc_ids_ (its frames).
+    cluster_labels_ (the clustering's, -1 noise) and classes_ ((n_window,) int64, of the last window),
+    doc_ids_ (its frames).
     `frame_labels()` gives every frame seen its key-place id.
     """
 
@@ -159,7 +160,7 @@ class PlaceDiscovery:
             return []
         clusters = self._cluster(p_z_d)
         classes = contiguous_classes(clusters, self.max_noise_gap, self.min_class_frames)
-        self.dbscan_labels_, self.classes_, self.doc_ids_ = clusters, classes, doc_ids
+        self.cluster_labels_, self.classes_, self.doc_ids_ = clusters, classes, doc_ids
         self._last = (p_z_d, doc_ids, window_start, counts, window_index)
         if classes.max(initial=NOISE) == NOISE:
             logger.info("window %d: %s left all %d documents as noise; no key-place",

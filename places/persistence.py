@@ -52,7 +52,8 @@ def discovery_state_arrays(discovery: PlaceDiscovery) -> tuple[dict[str, np.ndar
     meta = {"key_places": keyplace_meta, "n_windows": d.n_windows_, "last": None,
             "has_labels": hasattr(d, "classes_")}
     if hasattr(d, "classes_"):
-        arrays.update({"dbscan_labels": np.asarray(d.dbscan_labels_, np.int64),
+        # "dbscan_labels": the array's name from before HDBSCAN, so that older maps still load
+        arrays.update({"dbscan_labels": np.asarray(d.cluster_labels_, np.int64),
                        "classes": np.asarray(d.classes_, np.int64), "doc_ids": np.asarray(d.doc_ids_, np.int64)})
     if d._last is not None:
         p_z_d, doc_ids, window_start, counts, window_index = d._last
@@ -76,7 +77,7 @@ def restore_discovery(discovery: PlaceDiscovery, arrays: StateArrays, meta: dict
     if meta["has_labels"]:
         d.doc_ids_ = arrays.get("doc_ids", np.int64, (None,))
         d.classes_ = arrays.get("classes", np.int64, (len(d.doc_ids_),))
-        d.dbscan_labels_ = arrays.get("dbscan_labels", np.int64, (len(d.doc_ids_),))
+        d.cluster_labels_ = arrays.get("dbscan_labels", np.int64, (len(d.doc_ids_),))
     d._last = None
     last = meta["last"]
     if last is not None:

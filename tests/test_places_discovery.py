@@ -93,7 +93,7 @@ def test_all_noise_window_gives_no_key_place_and_no_crash(route):
                                       discovery)
     assert key_places == []
     assert np.all(discovery.frame_labels() == -1)
-    assert np.all(discovery.dbscan_labels_ == -1)
+    assert np.all(discovery.cluster_labels_ == -1)
     assert discovery.place_groups().size == 0
 
 
