@@ -302,6 +302,8 @@ def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap)
     if remap:
         uninterrupted.remap_words(update)
     arrays, meta = topic_model_state_arrays(uninterrupted)
+    # the E-step's own counts are saved only once a remap makes them differ from the window's
+    assert any(name.startswith("kept_X") for name in arrays) == remap
     path = write_state(tmp_path / "topics.npz", {"topics": meta}, arrays)
     header, saved = read_state(path)
     resumed = restore_topic_model(IncrementalPLSI(5, window=300, fold_in=50, seed=0), saved, header["topics"])

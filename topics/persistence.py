@@ -3,12 +3,12 @@
 The window's counts X_, its documents' frame ids, p(z|d), p(w|z), the documents still pending (as
 the blocks they were queued in, so the next update stacks exactly the same matrix), the stream
 counters, the update history, and the last window E-step that the next update's step 4 takes its
-old-document posteriors from: its counts, f/q per entry, parameters, the matrix it ran on and the
-vocabulary remap composed since (the metadata says whether there is one: a CSR matrix is saved as
-several arrays, none under its own name). A state saved without the kept E-step gets one E-step
-under the saved parameters, so it continues, though not bit for bit. The only random choice, the
-initial fit's start, is drawn from the model's seed when the first window fills, so there is no
-RNG state to keep.
+old-document posteriors from: its counts, f/q per entry, parameters, the matrix it ran on (unless it
+is X_ itself, as it is until a vocabulary remap) and the vocabulary remap composed since (the
+metadata says whether there is one: a CSR matrix is saved as several arrays, none under its own
+name). A state saved without the kept E-step gets one E-step under the saved parameters, so it
+continues, though not bit for bit. The only random choice, the initial fit's start, is drawn from
+the model's seed when the first window fills, so there is no RNG state to keep.
 """
 
 from __future__ import annotations
@@ -34,17 +34,21 @@ def topic_model_state_arrays(model: IncrementalPLSI) -> tuple[dict[str, np.ndarr
                        "p_w_z": model.p_w_z_})
         meta.update({"window_start": model.window_start_, "log_likelihood": list(model.log_likelihood_),
                      "updates": model.updates_})
-        arrays.update(_kept_e_step_arrays(model._last_window_e_step))
-        meta["kept_e_step"] = {"remapped": model._last_window_e_step.gamma is not None}
+        kept = model._last_window_e_step
+        # Until a vocabulary remap, the E-step ran on the window's own counts: X_ is not saved twice.
+        counts_are_window = kept.X is model.X_
+        arrays.update(_kept_e_step_arrays(kept, save_counts=not counts_are_window))
+        meta["kept_e_step"] = {"remapped": kept.gamma is not None, "counts_are_window": counts_are_window}
     return arrays, meta
 
 
-def _kept_e_step_arrays(kept: _KeptEStep) -> dict[str, np.ndarray]:
+def _kept_e_step_arrays(kept: _KeptEStep, save_counts: bool) -> dict[str, np.ndarray]:
     expected = kept.expected
     arrays = {"kept_n_dz": expected.n_dz, "kept_n_wz": expected.n_wz, "kept_ratio": expected.ratio,
               "kept_theta": expected.theta, "kept_phi": expected.phi, "kept_log_likelihood":
               np.array([expected.log_likelihood])}
-    arrays.update(pack_csr("kept_X", kept.X))
+    if save_counts:
+        arrays.update(pack_csr("kept_X", kept.X))
     if kept.gamma is not None:
         arrays.update(pack_csr("kept_gamma", kept.gamma))
     return arrays
@@ -54,7 +58,7 @@ def _restore_kept_e_step(model: IncrementalPLSI, arrays: StateArrays, meta: dict
     if "kept_e_step" not in meta:  # a state saved before the E-step was kept
         return _KeptEStep(e_step(model._counts(model.X_), model.p_z_d_, model.p_w_z_), model.X_)
     K = model.n_topics
-    X = arrays.csr("kept_X")
+    X = model.X_ if meta["kept_e_step"].get("counts_are_window") else arrays.csr("kept_X")
     dtype = np.dtype(model.precision)
     expected = ExpectedCounts(
         n_dz=arrays.get("kept_n_dz", np.float64, (X.shape[0], K)),
