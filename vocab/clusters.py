@@ -52,7 +52,7 @@ class ClusterStats:
         return ClusterStats(self.n[index], self.mean[index], self.m2[index])
 
     def take_concat(self, keep: np.ndarray, other: ClusterStats) -> ClusterStats:
-        """self.take(keep).concat(other) for keep (K,) bool, in one copy of each array."""
+        """The rows where keep (K,) bool is True, then other's rows, in one copy of each array."""
         n_kept = int(np.count_nonzero(keep))
 
         def joined(mine: np.ndarray, theirs: np.ndarray) -> np.ndarray:
@@ -62,13 +62,6 @@ class ClusterStats:
             return out
 
         return ClusterStats(joined(self.n, other.n), joined(self.mean, other.mean), joined(self.m2, other.m2))
-
-    def concat(self, other: ClusterStats) -> ClusterStats:
-        return ClusterStats(
-            np.concatenate([self.n, other.n]),
-            np.concatenate([self.mean, other.mean]),
-            np.concatenate([self.m2, other.m2]),
-        )
 
     def nbytes(self) -> int:
         return self.n.nbytes + self.mean.nbytes + self.m2.nbytes
