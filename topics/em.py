@@ -230,16 +230,13 @@ def normalise_rows(counts: np.ndarray) -> np.ndarray:
 def normalise_columns(counts: np.ndarray) -> np.ndarray:
     """Columns scaled to sum to 1; an all-zero column stays zero (a topic with no mass).
     Entries below `_PARAMETER_FLOOR` become 0."""
-    totals = counts.sum(axis=0)
-    scale = np.zeros_like(totals)
-    np.divide(1.0, totals, out=scale, where=totals > 0)
-    return _flush_tiny(counts * scale)
+    return _flush_tiny(rescale_columns(counts))
 
 
 def rescale_columns(probabilities: np.ndarray) -> np.ndarray:
-    """Columns of non-negative `probabilities` (already free of tiny entries) scaled to sum to 1,
-    an all-zero column stays zero: normalise_columns without its flush, for columns that only lost
-    entries (every scale is at least 1, so no entry can become subnormal)."""
+    """Columns of non-negative `probabilities` scaled to sum to 1 (a new array), an all-zero column
+    stays zero: normalise_columns without its flush, enough for columns already free of tiny entries
+    that only lost entries (every scale is at least 1, so no entry can become subnormal)."""
     totals = probabilities.sum(axis=0)
     scale = np.zeros_like(totals)
     np.divide(1.0, totals, out=scale, where=totals > 0)
