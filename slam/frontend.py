@@ -137,12 +137,16 @@ class FrontEnd:
         indices = np.array(sorted(self._frame_refs), dtype=np.int64)
         poses = np.zeros((len(indices), 4, 4))
         measured = np.zeros(len(indices), dtype=bool)
-        for row, i in enumerate(indices):
-            kf_id, T_ref_c, ok = self._frame_refs[int(i)]
-            T_w_ref = self.keyframes[kf_id].T_w_c if kf_id is not None and kf_id in self.keyframes else np.eye(4)
-            poses[row] = T_w_ref @ T_ref_c
-            measured[row] = ok
+        for row, i in enumerate(indices.tolist()):
+            poses[row] = self._pose_of(i)
+            measured[row] = self._frame_refs[i][2]
         return indices, poses, measured
+
+    def _pose_of(self, index: int) -> np.ndarray:
+        """T_w_c (4, 4) of processed frame `index`, composed from its keyframe's current pose."""
+        kf_id, T_ref_c, _ = self._frame_refs[index]
+        T_w_ref = self.keyframes[kf_id].T_w_c if kf_id is not None and kf_id in self.keyframes else np.eye(4)
+        return T_w_ref @ T_ref_c
 
     def keyframe(self, kf_id: int) -> KeyframeRecord:
         return self.keyframes[kf_id]
@@ -402,8 +406,7 @@ class FrontEnd:
         anchored = np.empty_like(points_w)
         for f0 in np.unique(first_frames).tolist():
             rows = np.flatnonzero(first_frames == f0)
-            kf_id, T_ref_c, _ = self._frame_refs[f0]
-            T_w_a = (self.keyframes[kf_id].T_w_c if kf_id is not None else np.eye(4)) @ T_ref_c
+            T_w_a = self._pose_of(f0)
             depth = transform(invert(T_w_a), points_w[rows])[:, 2]
             anchored[rows] = transform(T_w_a, back_project(first_keypoints[rows], depth, self.K))
         uv, z = project(anchored, T_c_w, self.K)
