@@ -83,6 +83,27 @@ class Renderer:
         rows = np.arange(cols)
         return t[rows, best], idx[best], along[rows, best]
 
+    def _cast_view(self, x: float, z: float, yaw: float, column_stride: int = 1):
+        """A level camera at ground position (x, z) looking along (sin yaw, cos yaw): its right axis
+        (2,), the ray direction (W', 2) of every column_stride-th column, and `cast_columns`' (t, face,
+        along) for those rays."""
+        right = np.array([np.cos(yaw), -np.sin(yaw)])
+        forward = np.array([np.sin(yaw), np.cos(yaw)])
+        origin = np.array([x, z])
+        direction = self.x_over_z[::column_stride, None] * right[None] + forward[None]
+        return right, direction, self.cast_columns(origin, direction, self.visible_walls(origin, forward, right))
+
+    def _plane_depths(self, y_over_z: np.ndarray, height_m: float):
+        """Per image row with ray slope y_over_z (R,): (below (R,) bool: the floor's half, the height
+        (R,) of the camera above the floor or below the ceiling, the z-depth (R,) of the floor or
+        ceiling, inf where the row meets neither: the horizon, or the sky without a ceiling)."""
+        below = y_over_z > 0
+        plane_height = np.where(below, height_m, self.world.wall_height_m - height_m)
+        with np.errstate(divide="ignore"):
+            t_row = np.where(y_over_z != 0, plane_height / np.abs(y_over_z), np.inf)
+        has_plane = below | (self.world.has_ceiling & ~below)
+        return below, plane_height, np.where(has_plane & np.isfinite(t_row), t_row, np.inf)
+
     def render(self, x: float, z: float, yaw: float, height_m: float, want_depth: bool = True,
                want_ground_x: bool = False):
         """Image (H, W) uint8 grey levels and z-depth (H, W) float32 metres (0: sky; None unless
@@ -90,11 +111,7 @@ class Renderer:
         (sin yaw, cos yaw). With `want_ground_x`, also the (H, W) float32 world x of each pixel's
         surface point."""
         world, walls = self.world, self.walls
-        right = np.array([np.cos(yaw), -np.sin(yaw)])
-        forward = np.array([np.sin(yaw), np.cos(yaw)])
-        origin = np.array([x, z])
-        direction = self.x_over_z[:, None] * right[None] + forward[None]  # (W, 2)
-        t_col, seg, along = self.cast_columns(origin, direction, self.visible_walls(origin, forward, right))
+        right, direction, (t_col, seg, along) = self._cast_view(x, z, yaw)
         hit_wall = np.isfinite(t_col)
         t_col_safe = np.where(hit_wall, t_col, FAR_M)
 
@@ -118,12 +135,7 @@ class Renderer:
 
         # Floor and ceiling: depth, level and coordinates per row.
         yv = self.y_over_z
-        below = yv > 0
-        plane_height = np.where(below, height_m, world.wall_height_m - height_m)
-        with np.errstate(divide="ignore"):
-            t_row = np.where(yv != 0, plane_height / np.abs(yv), np.inf)
-        has_plane = below | (world.has_ceiling & ~below)
-        t_row = np.where(has_plane & np.isfinite(t_row), t_row, np.inf)
+        below, plane_height, t_row = self._plane_depths(yv, height_m)
         t_row_safe = np.minimum(t_row, FAR_M)
         pdens = world.plane_texels_per_m
         plane_fp = np.maximum(t_row_safe / self.fx, t_row_safe**2 / (plane_height * self.fy)) * pdens
@@ -213,17 +225,9 @@ class Renderer:
         appearance-only method can tell the frame belongs to (the camera sees the next area before
         it enters it)."""
         world = self.world
-        right = np.array([np.cos(yaw), -np.sin(yaw)])
-        forward = np.array([np.sin(yaw), np.cos(yaw)])
-        origin = np.array([x, z])
-        direction = self.x_over_z[::stride, None] * right[None] + forward[None]
-        t_col, face, _ = self.cast_columns(origin, direction, self.visible_walls(origin, forward, right))
+        _, direction, (t_col, face, _) = self._cast_view(x, z, yaw, stride)
         yv = self.y_over_z[::stride]
-        below = yv > 0
-        plane_height = np.where(below, height_m, world.wall_height_m - height_m)
-        with np.errstate(divide="ignore"):
-            t_row = np.where(yv != 0, plane_height / np.abs(yv), np.inf)
-        t_row = np.where(below | world.has_ceiling, t_row, np.inf)
+        _, _, t_row = self._plane_depths(yv, height_m)
         wall_px = t_col[None, :] < t_row[:, None]
         if not world.has_ceiling:  # above a face's top is sky
             wall_top = self.walls.height[face] - height_m
@@ -232,7 +236,7 @@ class Renderer:
         areas = np.broadcast_to(wall_area[None, :], wall_px.shape).copy()
         plane_px = ~wall_px & np.isfinite(t_row)[:, None]
         rows, cols = np.nonzero(plane_px)
-        ground = origin[None, :] + t_row[rows, None] * direction[cols]
+        ground = np.array([x, z])[None, :] + t_row[rows, None] * direction[cols]
         areas[rows, cols] = world.area_at(ground[:, 0], ground[:, 1])
         areas[~wall_px & ~plane_px] = -1
         counted = areas[areas >= 0]
