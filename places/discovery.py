@@ -38,11 +38,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from keyplaces.places.clustering import hdbscan_labels
 from keyplaces.places.config import PlacesConfig
 from keyplaces.places.keyplace import KeyPlace
 from keyplaces.topics.errors import TopicInputError
 from scipy.sparse.csgraph import connected_components
-from sklearn.cluster import DBSCAN, HDBSCAN
+from sklearn.cluster import DBSCAN
 
 logger = logging.getLogger(__name__)
 
@@ -178,11 +179,7 @@ class PlaceDiscovery:
         if self.clustering == "hdbscan":
             if n < max(self.min_cluster_size, self.min_pts):
                 return np.full(n, NOISE, dtype=np.int64)
-            # Exact either way; a tree search pays below ~20 dimensions (500 documents: 5.0 against
-            # 7.5 ms at K=10, 12.3 against 7.3 ms at K=50, one thread).
-            algorithm = "brute" if p_z_d.shape[1] >= 20 else "auto"
-            return HDBSCAN(min_cluster_size=self.min_cluster_size, min_samples=self.min_pts, algorithm=algorithm,
-                           copy=True).fit(p_z_d).labels_.astype(np.int64)
+            return hdbscan_labels(p_z_d, self.min_cluster_size, self.min_pts)
         if n < self.min_pts:
             return np.full(n, NOISE, dtype=np.int64)
         return DBSCAN(eps=self.eps, min_samples=self.min_pts, algorithm="brute").fit(p_z_d).labels_.astype(np.int64)

@@ -48,3 +48,47 @@ def test_clustering_is_configured_and_checked():
         PlaceDiscovery(clustering="hdbscan", min_cluster_size=1)
     # fewer documents than the smallest cluster: all noise, no key-place, no error
     assert PlaceDiscovery(clustering="hdbscan").update(np.full((6, 3), 1 / 3), np.arange(6), 0) == []
+
+
+def _planted_windows(seed):
+    """Windows like the pipeline's: K-topic mixtures, places as runs of frames near one mixture,
+    gradual transitions between some, uniform noise frames; some windows rounded to 2 decimals
+    (duplicate points and tied distances, where a spanning tree's tie-breaking shows)."""
+    rng = np.random.default_rng(seed)
+    for n_topics in (3, 10, 19, 20, 50):
+        for variant in range(4):
+            n_places = rng.integers(2, 12)
+            lengths = rng.integers(8, 80, size=n_places)
+            centres = rng.dirichlet(np.full(n_topics, 0.3), size=n_places)
+            rows = [rng.dirichlet(c * rng.uniform(30, 300) + 1e-3, size=m) for c, m in zip(centres, lengths)]
+            if variant == 1:   # blends between consecutive places
+                rows.insert(1, np.linspace(centres[0], centres[1], 30))
+            if variant == 2:   # scattered noise documents
+                rows.append(rng.dirichlet(np.ones(n_topics), size=40))
+            p = np.vstack(rows)
+            if variant == 3:
+                p = np.round(p, 2)
+            yield n_topics, p
+
+
+def test_hdbscan_labels_are_scikit_learns_on_random_and_planted_windows():
+    from sklearn.cluster import HDBSCAN
+    from keyplaces.places.clustering import BRUTE_FROM_DIMENSION, hdbscan_labels
+
+    checked = 0
+    for seed in range(3):
+        for n_topics, p in _planted_windows(seed):
+            for min_cluster_size, min_samples in ((10, 5), (5, 3)):
+                algorithm = "brute" if n_topics >= BRUTE_FROM_DIMENSION else "auto"
+                expected = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples,
+                                   algorithm=algorithm, copy=True).fit(p).labels_
+                np.testing.assert_array_equal(hdbscan_labels(p, min_cluster_size, min_samples), expected)
+                checked += 1
+    rng = np.random.default_rng(5)
+    for n, d in ((500, 10), (500, 50), (60, 2), (12, 30)):   # structureless points, tiny windows
+        p = rng.random((n, d))
+        for algorithm in ("brute" if d >= BRUTE_FROM_DIMENSION else "auto",):
+            expected = HDBSCAN(min_cluster_size=10, min_samples=5, algorithm=algorithm, copy=True).fit(p).labels_
+            np.testing.assert_array_equal(hdbscan_labels(p, 10, 5), expected)
+            checked += 1
+    assert checked == 124
