@@ -64,7 +64,8 @@ def _euclidean_distances(X: np.ndarray) -> np.ndarray:
     """(n, n) float64 distances with euclidean_distances(X)'s arithmetic: -2 X X^T + |x|^2 + |y|^2,
     clipped at 0, zero diagonal, square root."""
     squared_norms = np.einsum("ij,ij->i", X, X)
-    distances = -2 * (X @ X.T)
+    distances = X @ X.T
+    distances *= -2
     distances += squared_norms[:, np.newaxis]
     distances += squared_norms[np.newaxis, :]
     np.maximum(distances, 0, out=distances)

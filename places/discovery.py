@@ -102,6 +102,27 @@ def contiguous_classes(cluster_labels: np.ndarray, max_noise_gap: int, min_class
     return classes
 
 
+def _summed_rows(counts, groups: list[np.ndarray]) -> list:
+    """For each array of row positions, the (1, n_words) CSR float64 sum of those rows of counts
+    (None without counts). A class's rows are consecutive, so with CSR counts its sum is a bincount
+    over one slice of the stored entries, adding each word's counts in row order as
+    counts[rows].sum(axis=0) does."""
+    if counts is None:
+        return [None] * len(groups)
+    sums = []
+    for rows in groups:
+        if sp.issparse(counts) and counts.format == "csr" and rows[-1] - rows[0] + 1 == rows.size:
+            a, b = counts.indptr[rows[0]], counts.indptr[rows[-1] + 1]
+            dense = np.bincount(counts.indices[a:b], weights=counts.data[a:b], minlength=counts.shape[1])
+        else:
+            dense = counts[rows].sum(axis=0)
+        dense = np.asarray(dense, dtype=np.float64).ravel()
+        words = np.flatnonzero(dense).astype(np.int32)
+        sums.append(sp.csr_matrix((dense[words], words, np.array([0, words.size], dtype=np.int32)),
+                                  shape=(1, dense.size)))
+    return sums
+
+
 class PlaceDiscovery:
     """Place discovery (HDBSCAN or DBSCAN classes) and key-place selection over IpLSI's sliding window.
 
@@ -261,7 +282,7 @@ class PlaceDiscovery:
                 last = int(frame)
 
     def _select(self, classes, p_z_d, doc_ids, counts, window_index, in_region) -> list[KeyPlace]:
-        selected = []
+        chosen = []
         for class_id in range(classes.max(initial=NOISE) + 1):
             positions = np.flatnonzero(classes == class_id)
             if not in_region(int(positions[0])):
@@ -270,32 +291,34 @@ class PlaceDiscovery:
             representative = int(members[len(members) // 2])
             if int(members[0]) in self._selected_members or representative in self._selected_members:
                 continue
-            bag = None
-            if counts is not None:
-                bag = sp.csr_matrix(counts[positions].sum(axis=0), dtype=np.float64)
+            chosen.append((positions, members, representative))
+        bags = _summed_rows(counts, [positions for positions, _, _ in chosen])
+        selected = []
+        for (positions, members, representative), bag in zip(chosen, bags):
             key_place = KeyPlace(
                 id=len(self.key_places_), member_ids=members, representative_id=representative,
                 topic_signature=p_z_d[positions].mean(axis=0), bag_of_words=bag,
                 window_index=window_index, kind="exemplar" if self.mode == "temporal" else "place")
             self.key_places_.append(key_place)
-            self._selected_members.update(int(m) for m in members)
-            for m in members:
-                self._selected_label.setdefault(int(m), key_place.id)
+            member_list = members.tolist()
+            self._selected_members.update(member_list)
+            for m in member_list:
+                self._selected_label.setdefault(m, key_place.id)
             selected.append(key_place)
         return selected
 
     def _carry_labels(self, classes: np.ndarray, doc_ids: np.ndarray) -> None:
         """A class that holds frames of a key-place passes that key-place to its unlabelled frames."""
         for class_id in range(classes.max(initial=NOISE) + 1):
-            members = doc_ids[classes == class_id]
-            known = [self._label_of(int(m)) for m in members]
-            known = [k for k in known if k != NOISE]
+            members = doc_ids[classes == class_id].tolist()
+            labels = [self._label_of(m) for m in members]
+            known = [k for k in labels if k != NOISE]
             if not known:
                 continue
             owner = int(np.bincount(known).argmax())
-            for m in members:
-                if self._label_of(int(m)) == NOISE:
-                    self._carried_label[int(m)] = owner
+            for m, label in zip(members, labels):
+                if label == NOISE:
+                    self._carried_label[m] = owner
 
     def _label_of(self, frame: int) -> int:
         return self._selected_label.get(frame, self._carried_label.get(frame, NOISE))
