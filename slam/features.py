@@ -161,7 +161,9 @@ class FeatureExtractor:
         quota = max(1, n_keep // (self.grid_cols * self.grid_rows))
         chosen = order[rank < quota]
         if len(chosen) < n_keep:
-            rest = np.setdiff1d(np.arange(len(xy)), chosen, assume_unique=True)
+            unchosen = np.ones(len(xy), dtype=bool)
+            unchosen[chosen] = False
+            rest = np.flatnonzero(unchosen)
             rest = rest[np.argsort(-response[rest], kind="stable")][: n_keep - len(chosen)]
             chosen = np.concatenate([chosen, rest])
         elif len(chosen) > n_keep:

@@ -353,11 +353,12 @@ class FrontEnd:
         landmark_ids = np.full(len(features), -1, np.int64)
         landmark_ids[inlier_kps] = ids[inlier_rows]
         landmarks = self.store.landmarks
-        for f, lm_id, skip in zip(inlier_kps.tolist(), ids[inlier_rows].tolist(), drifted.tolist()):
+        for lm_id, skip, keypoint, descriptor in zip(ids[inlier_rows].tolist(), drifted.tolist(),
+                                                     features.keypoints[inlier_kps], features.descriptors[inlier_kps]):
             if skip:
-                landmarks[lm_id].follow(frame.index, features.keypoints[f], features.descriptors[f])
+                landmarks[lm_id].follow(frame.index, keypoint, descriptor)
             else:
-                landmarks[lm_id].observe(frame.index, features.keypoints[f], features.descriptors[f])
+                landmarks[lm_id].observe(frame.index, keypoint, descriptor)
         self._velocity = invert(self._T_w_last) @ T_w_c
         self._T_w_last = T_w_c
         n_tracked = len(inlier_kps)
@@ -400,9 +401,9 @@ class FrontEnd:
         this frame's (T_c_w) poses. A track that slides over the surface (a patch followed as it is
         magnified) drifts from its first ray even where the landmark, adjusted to the slid
         observations, still reprojects well."""
-        landmarks = self.store.landmarks
-        first_frames = np.array([landmarks[i].frames[0] for i in landmark_ids.tolist()], np.int64)
-        first_keypoints = np.array([landmarks[i].keypoints[0] for i in landmark_ids.tolist()], np.float64)
+        tracked = [self.store.landmarks[i] for i in landmark_ids.tolist()]
+        first_frames = np.fromiter((lm.frames[0] for lm in tracked), np.int64, count=len(tracked))
+        first_keypoints = np.array([lm.keypoints[0] for lm in tracked], np.float64)
         anchored = np.empty_like(points_w)
         for f0 in np.unique(first_frames).tolist():
             rows = np.flatnonzero(first_frames == f0)
@@ -426,14 +427,15 @@ class FrontEnd:
         keep = np.ones(len(kp_ids), dtype=bool)
         if not cfg.align_tracks or len(kp_ids) == 0 or not self._recent_left:
             return keep
-        landmarks = self.store.landmarks
-        last_seen = np.array([landmarks[lm_id].last_seen for lm_id in landmark_ids.tolist()], np.int64)
+        tracked = [self.store.landmarks[lm_id] for lm_id in landmark_ids.tolist()]
+        last_seen = np.fromiter((lm.last_seen for lm in tracked), np.int64, count=len(tracked))
+        last_keypoints = np.array([lm.last_keypoint for lm in tracked], np.float32)
         w = cfg.alignment_window_px
         for index, image in self._recent_left.items():
             rows = np.flatnonzero(last_seen == index)
             if len(rows) == 0:
                 continue
-            prev_xy = np.array([landmarks[int(landmark_ids[k])].last_keypoint for k in rows], np.float32)
+            prev_xy = last_keypoints[rows]
             detected = features.keypoints[kp_ids[rows]]
             moved, status, _ = cv2.calcOpticalFlowPyrLK(
                 image, frame.left, prev_xy.reshape(-1, 1, 2), detected.reshape(-1, 1, 2).copy(), winSize=(w, w),
@@ -450,14 +452,14 @@ class FrontEnd:
         ref = self._last_keyframe
         ref_ids = ref.landmark_ids[ref.landmark_ids >= 0]
         landmarks = self.store.landmarks
-        ref_ids = np.array([i for i in ref_ids if i in landmarks and len(landmarks[int(i)].frames) >= 2], np.int64)
+        ref_ids = np.array([i for i in ref_ids.tolist() if i in landmarks and len(landmarks[i].frames) >= 2], np.int64)
         tracked = landmark_ids >= 0
         common = np.isin(landmark_ids, ref_ids) & tracked
         parallax = 0.0
         if common.any():
             cur_f = np.flatnonzero(common)
-            ref_f = np.array([self.store.landmarks[int(landmark_ids[f])].keyframe_features.get(ref.id, -1)
-                              for f in cur_f])
+            ref_f = np.array([landmarks[lm_id].keyframe_features.get(ref.id, -1)
+                              for lm_id in landmark_ids[cur_f].tolist()], np.int64)
             ok = ref_f >= 0
             if ok.any():
                 parallax = float(np.median(np.linalg.norm(features.keypoints[cur_f[ok]] - ref.keypoints[ref_f[ok]],
