@@ -352,13 +352,8 @@ class FrontEnd:
         timing["pose"] += t5 - t4
         landmark_ids = np.full(len(features), -1, np.int64)
         landmark_ids[inlier_kps] = ids[inlier_rows]
-        landmarks = self.store.landmarks
-        for lm_id, skip, keypoint, descriptor in zip(ids[inlier_rows].tolist(), drifted.tolist(),
-                                                     features.keypoints[inlier_kps], features.descriptors[inlier_kps]):
-            if skip:
-                landmarks[lm_id].follow(frame.index, keypoint, descriptor)
-            else:
-                landmarks[lm_id].observe(frame.index, keypoint, descriptor)
+        self.store.record_matches(ids[inlier_rows], frame.index, features.keypoints[inlier_kps],
+                                  features.descriptors[inlier_kps], drifted)
         self._velocity = invert(self._T_w_last) @ T_w_c
         self._T_w_last = T_w_c
         n_tracked = len(inlier_kps)
@@ -536,7 +531,7 @@ class FrontEnd:
         for kf_id, T in result.poses.items():
             self.keyframes[kf_id].T_w_c = T
         for lm_id, p in result.points.items():
-            self.store.landmarks[lm_id].position_w = np.asarray(p, dtype=np.float64)
+            self.store.set_position(lm_id, p)
         for kf_id, f in result.outliers:
             kf = self.keyframes[kf_id]
             lm_id = int(kf.landmark_ids[f])
@@ -679,7 +674,7 @@ class FrontEnd:
         second.T_w_c = result.poses[second.id]
         second.T_prev_cur = invert(first.T_w_c) @ second.T_w_c
         for lm_id, p in result.points.items():
-            self.store.landmarks[lm_id].position_w = np.asarray(p, dtype=np.float64)
+            self.store.set_position(lm_id, p)
         second.covariance = result.covariance_last
 
     def _follow_reference(self, frame: Frame) -> dict | None:

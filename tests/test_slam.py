@@ -47,6 +47,40 @@ def test_covisibility_counts_shared_landmarks_by_hand():
     assert graph.weight(3, 1) == 1 and graph.weight(3, 2) == 2 and graph.weight(3, 0) == 0
 
 
+def test_landmark_store_arrays_stay_those_of_a_fresh_build():
+    from keyplaces.slam.landmarks import LandmarkStore
+
+    rng = np.random.default_rng(3)
+    store = LandmarkStore()
+
+    def fresh(store):
+        ids = np.array(sorted(store.active), np.int64)
+        return (ids, np.array([store.landmarks[i].position_w for i in ids]).reshape(-1, 3),
+                np.array([store.landmarks[i].descriptor for i in ids]) if len(ids) else None)
+
+    def check():
+        for kept, built in zip(store.active_arrays(), fresh(store)):
+            assert (kept is None and built is None) or np.array_equal(kept, built)
+
+    for frame in range(40):
+        if frame % 7 == 0:
+            for _ in range(30):
+                store.create(rng.normal(size=3), rng.integers(0, 256, 32, dtype=np.uint8))
+        check()
+        ids = store.active_arrays()[0]
+        matched = np.sort(rng.choice(ids, size=len(ids) // 2, replace=False))
+        store.record_matches(matched, frame, rng.normal(size=(len(matched), 2)).astype(np.float32),
+                             rng.integers(0, 256, (len(matched), 32), dtype=np.uint8), rng.random(len(matched)) < 0.3)
+        check()
+        if frame % 5 == 0:
+            store.set_position(int(matched[0]), np.zeros(3))
+        store.end_tracks(rng.choice(ids, size=min(4, len(ids)), replace=False).tolist(), min_length=2)
+        check()
+    store.end_tracks(list(store.active), min_length=2)
+    check()
+    assert store.active_arrays()[2] is None
+
+
 def test_kitti06_stereo_accuracy(kitti06, kitti06_run):
     front_end, outputs = kitti06_run
     assert all(o.status in ("tracked", "initializing") for o in outputs)
