@@ -27,7 +27,7 @@ import numpy as np
 
 from keyplaces.vocab.projection import Projection
 
-_ROW_CHUNK = 2048
+_BLOCK_BYTES = 1 << 20  # a block of features' distances to all roots stays in a core's L2 cache
 
 
 def match_limits(
@@ -131,66 +131,90 @@ class ForestIndex:
     def n_words(self) -> int:
         return len(self.root_points)
 
+    def _block_rows(self) -> int:
+        """Features per block: the block's (rows, W) float32 distances fit `_BLOCK_BYTES`, in multiples of 64.
+
+        Multiples of 64 also keep every row's float32 product the same as in one product over all
+        rows: OpenBLAS's kernels handle a leftover of fewer rows than their unroll differently.
+        """
+        rows = _BLOCK_BYTES // (4 * max(self.n_words, 1))
+        return max(64, rows // 64 * 64)
+
     def _visits(self, z: np.ndarray, every_feature: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The words each feature visits, for features z (N, d) float32.
 
         Returns (nearest root's word (N,) int64, and for the features that visit several words,
         or for all features with every_feature, (V,) int64 feature and word of every visit, grouped
-        by feature).
+        by feature, nearest root first).
 
-        Measured against alternatives, all exact (the synthetic world's 2,903 roots, 1,500 features,
-        one thread, a loaded machine): blocks of rows in a cache-sized scratch buffer with row
-        minima instead of argmin were slower (6.3 against 6.0 ms); a k-means grouping of the roots
-        with triangle-inequality bounds searched 94-99 % of the roots (projected ORB has no
-        structure at this scale: the nearest root is at 4.1, the median root at 7.5); bounds from
-        the leading 16 PCA axes left 8-11 % of the roots to finish; OpenCV's FLANN, BFMatcher
-        and sklearn's ArgKmin were 8-25 ms. The float32 product alone takes ~2.8 ms here.
+        The squared distances (less ||z||^2) of a block of features to all roots are one float32
+        product, the block small enough to stay in cache; the nearest root is the row's argmin, the
+        next ones argmins again with the roots already taken set to infinity, as long as they are
+        within the visit limit (ties go to the lower word id, as argmin does). For the few visits
+        allowed this reads the block a few times instead of comparing every (feature, root) pair
+        with the limit and gathering the hits (synthetic world, 3,093 roots, 1,500 features: 5.3
+        against 7.2 ms, one thread).
+
+        Exact alternatives measured and dropped (same vocabulary): a lower bound from the leading
+        16 PCA axes plus the residual norms (Cauchy-Schwarz, one extra column of the product) leaves
+        ~80 candidate roots per feature, and finding them is itself a pass over every pair; the
+        product's cost is mostly writing the (N, W) block (0.75 ms of its 2.8 ms at 4 dims), so
+        fewer dims buy little. A k-means grouping of the roots with triangle-inequality or
+        Voronoi-hyperplane bounds searched 93-95 % of the roots (projected ORB has no structure
+        at this scale: the nearest root is at 4.1, the median root at 7.5); probing the 8 nearest
+        of 32 groups (25 % of the roots) still missed the nearest root for 3.4 % of features.
+        Earlier: OpenCV's FLANN, BFMatcher and sklearn's ArgKmin were 8-25 ms.
         """
-        nearest = np.empty(len(z), np.int64)
-        features, words = [], []
-        augmented = np.empty((min(len(z), _ROW_CHUNK), z.shape[1] + 1), np.float32)
+        n = len(z)
+        nearest = np.empty(n, np.int64)
+        visits = np.full((n, self.max_visited), -1, np.int64)
+        augmented = np.empty((n, z.shape[1] + 1), np.float32)
+        augmented[:, :-1] = z
         augmented[:, -1] = 1.0
-        for start in range(0, len(z), _ROW_CHUNK):
-            block = z[start : start + _ROW_CHUNK]
-            rows = np.arange(len(block))
-            augmented[: len(block), :-1] = block
-            sq = augmented[: len(block)] @ self.root_affine
+        feature_sq = np.einsum("ij,ij->i", z, z)
+        block_rows = self._block_rows()
+        buffer = np.empty((min(n, block_rows), self.n_words), np.float32)
+        for start in range(0, n, block_rows):
+            stop = min(n, start + block_rows)
+            sq = np.matmul(augmented[start:stop], self.root_affine, out=buffer[: stop - start])
+            rows = np.arange(stop - start)
             best = sq.argmin(axis=1)
-            nearest[start : start + len(block)] = best
+            nearest[start:stop] = best
+            visits[start:stop, 0] = best
             if self.max_visited == 1:
-                if every_feature:
-                    features.append(rows + start)
-                    words.append(best)
                 continue
-            feature_sq = np.einsum("ij,ij->i", block, block)
-            limit = self.visit_sq_ratio * (sq[rows, best] + feature_sq) - feature_sq + 1e-6
-            flat = np.flatnonzero(sq <= limit[:, None])
-            row_of, word_of = np.divmod(flat, sq.shape[1])
-            per_row = np.bincount(row_of, minlength=len(block))
-            if not every_feature:
-                several = per_row[row_of] > 1
-                row_of, word_of = row_of[several], word_of[several]
-            if per_row.max() > self.max_visited:  # more roots within the ratio than may be visited: the nearest
-                order = np.lexsort((sq[row_of, word_of], row_of))
-                row_of, word_of = row_of[order], word_of[order]
-                visits = np.bincount(row_of, minlength=len(block))
-                rank = np.arange(len(row_of)) - (np.cumsum(visits) - visits)[row_of]
-                keep = rank < self.max_visited
-                row_of, word_of = row_of[keep], word_of[keep]
-            features.append(row_of + start)
-            words.append(word_of)
-        if not features:
-            return nearest, np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return nearest, np.concatenate(features).astype(np.int64), np.concatenate(words).astype(np.int64)
+            block_sq = feature_sq[start:stop]
+            limit = self.visit_sq_ratio * (sq[rows, best] + block_sq) - block_sq + 1e-6
+            open_rows, taken = rows, best
+            for rank in range(1, self.max_visited):
+                sq[open_rows, taken] = np.inf
+                if 2 * len(open_rows) < len(rows):
+                    following = sq[open_rows].argmin(axis=1)
+                else:
+                    following = sq.argmin(axis=1)[open_rows]
+                within = sq[open_rows, following] <= limit[open_rows]
+                open_rows, taken = open_rows[within], following[within]
+                if not len(open_rows):
+                    break
+                visits[start + open_rows, rank] = taken
+        if not every_feature:
+            several = np.flatnonzero(visits[:, 1] >= 0) if self.max_visited > 1 else np.zeros(0, np.int64)
+            visits = visits[several]
+            feature_ids = several
+        else:
+            feature_ids = np.arange(n)
+        visited = visits >= 0
+        return nearest, np.repeat(feature_ids, visited.sum(axis=1)), visits[visited]
 
     def query(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """vectors (N, D) float32 -> (leaf ids (N,) int64, word ids (N,) int64, matched (N,) bool).
 
-        The word is the word of the nearest leaf among the visited words' leaves. A feature that
-        visits a single word takes it without comparing leaves (its nearest leaf is one of that
-        word's); its leaf id is then the word's first leaf (leaf ids serve the "last seen" record
-        of pruning, which is per word). With leaf limits, every feature's nearest leaf is found
-        (the match is judged against it); the words are the same either way.
+        The word is the word of the nearest leaf among the visited words' leaves (a tie between
+        leaves of two words goes to the word whose root is nearer). A feature that visits a single
+        word takes it without comparing leaves (its nearest leaf is one of that word's); its leaf id
+        is then the word's first leaf (leaf ids serve the "last seen" record of pruning, which is
+        per word). With leaf limits, every feature's nearest leaf is found (the match is judged
+        against it); the words are the same either way.
         """
         n = len(vectors)
         if n == 0:
@@ -202,21 +226,21 @@ class ForestIndex:
         if len(feature_of_visit):  # grouped by feature (`_visits`)
             counts = self.word_leaf_count[word_of_visit]
             n_pairs = int(counts.sum())
-            pair_feature = np.repeat(feature_of_visit, counts)
             first_pair = np.cumsum(counts) - counts
             pair_leaf = np.repeat(self.word_leaf_start[word_of_visit] - first_pair, counts) + np.arange(n_pairs)
+            pair_z = np.repeat(z[feature_of_visit], counts, axis=0)
             dist = self.leaf_sqnorm[pair_leaf] - 2.0 * np.einsum(
-                "ij,ij->i", np.take(z, pair_feature, axis=0), np.take(self.leaf_points, pair_leaf, axis=0)
+                "ij,ij->i", pair_z, np.take(self.leaf_points, pair_leaf, axis=0)
             )
             # Pairs are grouped by feature: a segmented argmin.
-            starts = np.flatnonzero(np.r_[True, pair_feature[1:] != pair_feature[:-1]])
-            seg_min = np.minimum.reduceat(dist, starts)
-            seg_len = np.diff(np.r_[starts, n_pairs])
-            at_min = np.flatnonzero(dist <= np.repeat(seg_min, seg_len))
-            first = np.r_[True, pair_feature[at_min[1:]] != pair_feature[at_min[:-1]]]
-            best = pair_leaf[at_min[first]]
-            leaves[pair_feature[starts]] = best
-            words[pair_feature[starts]] = self.leaf_word[best]
+            first_visit = np.flatnonzero(np.r_[True, feature_of_visit[1:] != feature_of_visit[:-1]])
+            features = feature_of_visit[first_visit]
+            seg_len = np.add.reduceat(counts, first_visit)
+            starts = np.cumsum(seg_len) - seg_len
+            at_min = np.flatnonzero(dist <= np.repeat(np.minimum.reduceat(dist, starts), seg_len))
+            best = pair_leaf[at_min[np.searchsorted(at_min, starts)]]  # each segment's first pair at its minimum
+            leaves[features] = best
+            words[features] = self.leaf_word[best]
         m = self.match_dims
         if self.leaf_limit is None:
             matched = np.all(np.abs(z[:, :m] - self.root_points[words, :m]) <= self.word_limit[words], axis=1)
