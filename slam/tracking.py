@@ -48,7 +48,8 @@ def projection_search(points_w: np.ndarray, descriptors: np.ndarray, T_c_w: np.n
     kp_ids = nearest[inside].astype(np.int64)
     rows = np.broadcast_to(visible[:, None], inside.shape)[inside]
     cost = descriptor_distance(descriptors[rows], features.descriptors[kp_ids])
-    order = np.lexsort((cost, rows))
+    hamming = descriptors.dtype == np.uint8
+    order = _order_by(rows, cost, hamming)
     rows_s, cost_s, kp_s = rows[order], cost[order], kp_ids[order]
     first = np.ones(len(rows_s), dtype=bool)
     first[1:] = rows_s[1:] != rows_s[:-1]
@@ -59,12 +60,21 @@ def projection_search(points_w: np.ndarray, descriptors: np.ndarray, T_c_w: np.n
     best_cost = cost_s[starts]
     keep = (best_cost <= max_distance) & (best_cost <= ratio * second)
     cand_rows, cand_kps, cand_cost = rows_s[starts][keep], kp_s[starts][keep], best_cost[keep]
-    order = np.lexsort((cand_cost, cand_kps))
+    order = _order_by(cand_kps, cand_cost, hamming)
     cand_kps_s = cand_kps[order]
     unique = np.ones(len(order), dtype=bool)
     unique[1:] = cand_kps_s[1:] != cand_kps_s[:-1]
     chosen = order[unique]
     return Matches(cand_rows[chosen], cand_kps[chosen])
+
+
+def _order_by(keys: np.ndarray, cost: np.ndarray, hamming: bool) -> np.ndarray:
+    """np.lexsort((cost, keys)): by non-negative int keys, then by cost, ties in input order. Hamming
+    costs (whole numbers of bits, below 2**16) are packed with the key into one int64 for a single
+    stable argsort, several times quicker than lexsort's two passes."""
+    if hamming:
+        return np.argsort(keys.astype(np.int64) << 16 | cost.astype(np.int64), kind="stable")
+    return np.lexsort((cost, keys))
 
 
 def match_by_descriptor(descriptors_a: np.ndarray, descriptors_b: np.ndarray, ratio: float,

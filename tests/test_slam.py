@@ -81,6 +81,18 @@ def test_landmark_store_arrays_stay_those_of_a_fresh_build():
     assert store.active_arrays()[2] is None
 
 
+def test_projection_search_orders_hamming_costs_as_lexsort_does():
+    from keyplaces.slam.tracking import _order_by
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        n = int(rng.integers(0, 400))
+        keys, cost = rng.integers(0, 40, n), rng.integers(0, 257, n).astype(np.float32)
+        assert np.array_equal(_order_by(keys, cost, hamming=True), np.lexsort((cost, keys)))
+        real = rng.random(n).astype(np.float32)
+        assert np.array_equal(_order_by(keys, real, hamming=False), np.lexsort((real, keys)))
+
+
 def test_kitti06_stereo_accuracy(kitti06, kitti06_run):
     front_end, outputs = kitti06_run
     assert all(o.status in ("tracked", "initializing") for o in outputs)
