@@ -1,7 +1,8 @@
 """Place discovery: DBSCAN over the window's p(z|d), contiguous classes, key-place selection.
 
 Each update clusters the window's documents by their topic mixture with DBSCAN (scikit-learn,
-Euclidean, Eps and MinPts), as the paper does, or with HDBSCAN (`clustering="hdbscan"`).
+Euclidean, Eps and MinPts), as the paper does, or with HDBSCAN (`clustering="hdbscan"`; scikit-learn's
+labels, computed without the estimator's overhead by `keyplaces.places.clustering.hdbscan_labels`).
 
 Why HDBSCAN is the default: the camera's topic mixture changes gradually from one area to the next, and
 a single Eps that keeps a sparse area's frames together also chains two neighbouring areas through
