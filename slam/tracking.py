@@ -191,7 +191,8 @@ def refine_pose_stereo(points_w: np.ndarray, keypoints: np.ndarray, u_right: np.
         u = fx * pc[:, 0] / zs + K[0, 2]
         v = fy * pc[:, 1] / zs + K[1, 2]
         ur = u - fx * b / zs
-        r = np.stack([u - uv_meas[:, 0], v - uv_meas[:, 1], np.where(has_r, ur - ur_meas, 0.0)], axis=1)
+        r = np.empty((len(pts), 3))
+        r[:, 0], r[:, 1], r[:, 2] = u - uv_meas[:, 0], v - uv_meas[:, 1], np.where(has_r, ur - ur_meas, 0.0)
         r *= inv_sigma[:, None]
         err2 = (r ** 2).sum(axis=1)
         inliers = front & (err2 <= np.where(has_r, chi2_stereo, chi2_mono))
@@ -201,10 +202,11 @@ def refine_pose_stereo(points_w: np.ndarray, keypoints: np.ndarray, u_right: np.
             break
         # d(u, v, ur)/d(point in camera), then d(point)/d(xi) = [-[p]x | I] for T <- Exp(xi) T
         x, y = pc[:, 0], pc[:, 1]
-        du = np.stack([fx / zs, np.zeros_like(zs), -fx * x / zs ** 2], axis=1)
-        dv = np.stack([np.zeros_like(zs), fy / zs, -fy * y / zs ** 2], axis=1)
-        dur = np.stack([fx / zs, np.zeros_like(zs), -fx * (x - b) / zs ** 2], axis=1)
-        J_p = np.stack([du, dv, dur], axis=1) * inv_sigma[:, None, None]          # (M, 3, 3)
+        J_p = np.zeros((len(pts), 3, 3))                                              # (M, 3, 3)
+        J_p[:, 0, 0], J_p[:, 0, 2] = fx / zs, -fx * x / zs ** 2
+        J_p[:, 1, 1], J_p[:, 1, 2] = fy / zs, -fy * y / zs ** 2
+        J_p[:, 2, 0], J_p[:, 2, 2] = fx / zs, -fx * (x - b) / zs ** 2
+        J_p *= inv_sigma[:, None, None]
         J_p[~has_r, 2] = 0.0
         p_hat = np.zeros((len(pts), 3, 3))
         p_hat[:, 0, 1], p_hat[:, 0, 2], p_hat[:, 1, 2] = -pc[:, 2], pc[:, 1], -pc[:, 0]
@@ -213,8 +215,10 @@ def refine_pose_stereo(points_w: np.ndarray, keypoints: np.ndarray, u_right: np.
         norm = np.sqrt(err2)
         k = np.sqrt(chi2_stereo)
         w = np.where(norm <= k, 1.0, k / np.maximum(norm, 1e-12)) * front
-        H = np.einsum("m,mri,mrj->ij", w, J, J)
-        g = np.einsum("m,mri,mr->i", w, J, r)
+        J_rows = J.reshape(-1, 6)
+        weighted = J_rows * np.repeat(w, 3)[:, None]
+        H = weighted.T @ J_rows
+        g = weighted.T @ r.reshape(-1)
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
