@@ -27,7 +27,7 @@ import numpy as np
 
 from keyplaces.vocab.projection import Projection
 
-_BLOCK_BYTES = 1 << 20  # a block of features' distances to all roots stays in a core's L2 cache
+_BLOCK_BYTES = 2 << 20  # a block of features' distances to all roots stays in a core's L2 cache
 
 
 def match_limits(
@@ -228,7 +228,7 @@ class ForestIndex:
             n_pairs = int(counts.sum())
             first_pair = np.cumsum(counts) - counts
             pair_leaf = np.repeat(self.word_leaf_start[word_of_visit] - first_pair, counts) + np.arange(n_pairs)
-            pair_z = np.repeat(z[feature_of_visit], counts, axis=0)
+            pair_z = np.take(z, np.repeat(feature_of_visit, counts), axis=0)
             dist = self.leaf_sqnorm[pair_leaf] - 2.0 * np.einsum(
                 "ij,ij->i", pair_z, np.take(self.leaf_points, pair_leaf, axis=0)
             )
