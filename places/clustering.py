@@ -15,12 +15,15 @@ compiled single-linkage and cluster-extraction routines, so the labels are sciki
   as scikit-learn's `mst_from_mutual_reachability` (first unvisited index wins a tie; each edge is
   recorded from the node added last), written without the compaction.
 
-The routines used live in scikit-learn's private `sklearn.cluster._hdbscan` modules; if they cannot be
-imported, or the input is not finite, the public estimator is used instead.
+The routines used live in scikit-learn's private `sklearn.cluster._hdbscan` modules. Before their first
+use they are checked against the public estimator on a small fixed input (both paths); if they cannot
+be imported, fail or disagree (a scikit-learn whose internals changed), or the input is not finite, the
+public estimator is used instead.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import numpy as np
@@ -46,10 +49,40 @@ def hdbscan_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np
     `HDBSCAN(min_cluster_size=..., min_samples=..., algorithm="brute" if d >= BRUTE_FROM_DIMENSION
     else "auto").fit(X).labels_`. Needs min_samples <= n."""
     X = np.ascontiguousarray(X, dtype=np.float64)
+    if not _compiled_path_agrees() or X.shape[0] < 2 or not np.isfinite(X).all():
+        return _estimator_labels(X, min_cluster_size, min_samples)
+    return _compiled_labels(X, min_cluster_size, min_samples)
+
+
+def _estimator_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
+    algorithm = "brute" if X.shape[1] >= BRUTE_FROM_DIMENSION else "auto"
+    return HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, algorithm=algorithm,
+                   copy=True).fit(X).labels_.astype(np.int64)
+
+
+@functools.cache
+def _compiled_path_agrees() -> bool:
+    """Whether scikit-learn's private routines import, run and give the estimator's labels on three
+    noisy blobs below and above BRUTE_FROM_DIMENSION dimensions (one check per process, a few milliseconds)."""
+    if not _COMPILED:
+        logger.info("scikit-learn's HDBSCAN internals are not importable: using the HDBSCAN estimator")
+        return False
+    rng = np.random.default_rng(0)
+    for dim in (3, BRUTE_FROM_DIMENSION + 5):
+        X = np.repeat(rng.random((3, dim)), 30, axis=0) + rng.normal(0, 0.05, (90, dim))
+        try:
+            agree = np.array_equal(_compiled_labels(X, 10, 5), _estimator_labels(X, 10, 5))
+        except Exception as error:  # noqa: BLE001 - any failure of private code means: do not use it
+            logger.warning("scikit-learn's HDBSCAN internals failed (%s): using the HDBSCAN estimator", error)
+            return False
+        if not agree:
+            logger.warning("scikit-learn's HDBSCAN internals disagree with its estimator: using the estimator")
+            return False
+    return True
+
+
+def _compiled_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
     brute = X.shape[1] >= BRUTE_FROM_DIMENSION
-    if not _COMPILED or X.shape[0] < 2 or not np.isfinite(X).all():
-        return HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples,
-                       algorithm="brute" if brute else "auto", copy=True).fit(X).labels_.astype(np.int64)
     if brute:
         edges = _prim_mst(_mutual_reachability(_euclidean_distances(X), min_samples))
     else:

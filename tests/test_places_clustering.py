@@ -73,8 +73,10 @@ def _planted_windows(seed):
 
 def test_hdbscan_labels_are_scikit_learns_on_random_and_planted_windows():
     from sklearn.cluster import HDBSCAN
-    from keyplaces.places.clustering import BRUTE_FROM_DIMENSION, hdbscan_labels
+    from keyplaces.places.clustering import BRUTE_FROM_DIMENSION, _compiled_path_agrees, hdbscan_labels
 
+    # the quick path is in use with this scikit-learn (else the labels below are the estimator's own)
+    assert _compiled_path_agrees()
     checked = 0
     for seed in range(3):
         for n_topics, p in _planted_windows(seed):
@@ -92,3 +94,21 @@ def test_hdbscan_labels_are_scikit_learns_on_random_and_planted_windows():
             np.testing.assert_array_equal(hdbscan_labels(p, 10, 5), expected)
             checked += 1
     assert checked == 124
+
+
+def test_a_scikit_learn_whose_internals_changed_falls_back_to_its_estimator(monkeypatch):
+    from sklearn.cluster import HDBSCAN
+    from keyplaces.places import clustering
+
+    def moved(*args, **kwargs):
+        raise TypeError("tree_to_labels() takes 5 positional arguments")
+
+    monkeypatch.setattr(clustering, "tree_to_labels", moved)
+    clustering._compiled_path_agrees.cache_clear()
+    try:
+        assert not clustering._compiled_path_agrees()
+        p = np.random.default_rng(1).random((80, 4))
+        expected = HDBSCAN(min_cluster_size=10, min_samples=5, copy=True).fit(p).labels_
+        np.testing.assert_array_equal(clustering.hdbscan_labels(p, 10, 5), expected)
+    finally:
+        clustering._compiled_path_agrees.cache_clear()
