@@ -5,7 +5,7 @@
 Runs the slam front end on the KITTI clip and on the synthetic office world (3 laps at 2 m/s),
 feeds its ended tracks to an OnlineVocabulary and indexes every frame, on one thread (OpenCV,
 OpenMP and BLAS). Prints: indexing time per frame (wall and CPU, median and p90, features per
-frame), every update (frame, new tracks, words, seconds), words / leaves / memory / match rate
+frame; and per stage, the last frames replayed with the final vocabulary), every update (frame, new tracks, words, seconds), words / leaves / memory / match rate
 over time, and on the synthetic world the place recognition (revisit: camera within 2 m and 30
 degrees of a frame at least 100 frames earlier; keyplaces.evaluation) of OVV against a static
 k-means vocabulary of the same size trained on another synthetic world (seed 1) and on the real clips
@@ -98,6 +98,36 @@ def run_ovv(sequence, seed: int = 0) -> dict:
     }
 
 
+def indexing_stages(vocab, descriptors_of_frames: list[np.ndarray], n_frames: int = 100) -> dict:
+    """CPU ms median per frame of each indexing stage, replaying the last n_frames with the final vocabulary.
+
+    Stages: ORB bytes to bit vectors, the PCA projection, the root search (nearest roots and the visited
+    words, `ForestIndex._visits`), the whole query (the three before it plus the nearest leaves and the
+    match test), and the frame's bag of words from its word ids.
+    """
+    from keyplaces.vocab.bow import counts_vector
+    from keyplaces.vocab.descriptors import descriptor_vectors
+
+    index, times = vocab.index_, {}
+    frames = [d for d in descriptors_of_frames[-n_frames:] if len(d)]
+    for descriptors in frames:
+        c0 = time.process_time()
+        vectors = descriptor_vectors(descriptors, vocab.descriptor_kind)
+        c1 = time.process_time()
+        z = index.projection(vectors)
+        c2 = time.process_time()
+        index._visits(z, every_feature=index.leaf_limit is not None)
+        c3 = time.process_time()
+        _, words, _ = index.query(vectors)
+        c4 = time.process_time()
+        counts_vector(words, vocab.n_words)
+        c5 = time.process_time()
+        for stage, seconds in (("bits", c1 - c0), ("projection", c2 - c1), ("roots", c3 - c2), ("query", c4 - c3),
+                               ("bag", c5 - c4)):
+            times.setdefault(stage, []).append(seconds * 1e3)
+    return {stage: float(np.median(values)) for stage, values in times.items()} | {"frames": len(frames)}
+
+
 def report_run(name: str, run: dict) -> None:
     ms, cpu, nf = run["index_ms"], run["index_cpu_ms"], run["n_features"]
     n_frames = len(run["words"])
@@ -110,6 +140,12 @@ def report_run(name: str, run: dict) -> None:
         if big.any():
             print(f"indexing frames of >= 1000 features: wall median {np.median(ms[big]):.2f} ms, CPU median "
                   f"{np.median(cpu[big]):.2f} ms over {big.sum()} frames")
+    if run["vocab"].index_ is not None:
+        stages = indexing_stages(run["vocab"], run["descriptors"])
+        print(f"indexing stages, CPU median ms, the last {stages['frames']} frames replayed with the final "
+              f"{run['vocab'].n_words} words: bits {stages['bits']:.2f}, projection {stages['projection']:.2f}, "
+              f"root search {stages['roots']:.2f}, whole query {stages['query']:.2f} (projection, roots, leaves, "
+              f"match test), bag {stages['bag']:.2f}")
     print(f"updates: {len(run['updates'])} (frame, tracks added, words after, wall and CPU seconds):")
     for frame, tracks, n_words, seconds, cpu_seconds in run["updates"]:
         print(f"  frame {frame:5d}  +{tracks:5d} tracks  {n_words:6d} words  {seconds:.3f} s wall  {cpu_seconds:.3f} s CPU")

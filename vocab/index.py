@@ -14,11 +14,18 @@ one thread): a cKDTree over the roots in 12 dims took 16 ms per frame, one over 
 dozen per feature), so the cost grows with the number of words, not of leaves.
 
 The three-sigma match rule is evaluated in the projected space too (see `match_limits`).
-Measured (CPU, one thread, 1,500-feature frames, a loaded machine): on KITTI 06 (283 words,
-2,396 leaves) 2.8 ms median replaying its frames, 4.2 ms inside benchmarks/vocab.py, where the
-front end runs between frames and the caches are cold; on the synthetic world (2,903 words) 8-9
-and 10.9 ms: the (N, W) float32 product alone takes ~2.8 ms there, so the 3 ms of issue 5 is
-out of reach of an exact search over that many roots (see `ForestIndex._visits`).
+
+Measured (CPU, one thread, 1,500-feature frames, benchmarks/vocab.py, a machine shared with other
+jobs): KITTI 06 (342 words, 2,903 leaves) 2.8 ms median per frame (3.7 before the block search of
+`ForestIndex._visits`), the synthetic world (3,093 words, 18,771 leaves) 7.2 ms (10.6 before).
+Replaying the synthetic world's frames with its final vocabulary: ORB bits 0.1 ms, projection 0.3,
+root search 4.9 (its float32 product alone 2.8), nearest leaves 1.1, bag of words 0.15. So the
+3 ms of issue 5 is met on KITTI and out of reach of an exact search over 3,093 roots: every exact
+pruning tried leaves nearly all (feature, root) pairs to score (see `_visits`). An approximate
+search does not get there at 99.5 % of words unchanged either (the synthetic world's last frames,
+roots grouped by k-means into 32, the nearest groups probed): 96.3 % of the words are the same
+with 25 % of the roots searched, 98.8 % with 37 %, 99.65 % with 50 %; half the product saves
+~1.4 ms of the 7, so none is offered.
 """
 
 from __future__ import annotations
