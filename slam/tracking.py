@@ -215,10 +215,8 @@ def refine_pose_stereo(points_w: np.ndarray, keypoints: np.ndarray, u_right: np.
         norm = np.sqrt(err2)
         k = np.sqrt(chi2_stereo)
         w = np.where(norm <= k, 1.0, k / np.maximum(norm, 1e-12)) * front
-        J_rows = J.reshape(-1, 6)
-        weighted = J_rows * np.repeat(w, 3)[:, None]
-        H = weighted.T @ J_rows
-        g = weighted.T @ r.reshape(-1)
+        H = np.einsum("m,mri,mrj->ij", w, J, J)
+        g = np.einsum("m,mri,mr->i", w, J, r)
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
