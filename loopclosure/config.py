@@ -33,6 +33,15 @@ class LoopClosureConfig(StrictModel):
     covariance_inflation: float = Field(1.0, gt=0.0, description="multiplies the modelled loop covariance")
     floor_sigma_rad: float = Field(0.002, ge=0.0, description="rotation noise added to every loop covariance")
     floor_sigma_m: float = Field(0.01, ge=0.0, description="translation noise added to every loop covariance")
+    max_translation_sigma_m: float | None = Field(
+        0.25, gt=0.0,
+        description="reject a verified pose whose inliers fix its translation only to a larger standard deviation "
+                    "(metres, worst direction, from the PnP information with any one inlier left out); None: no "
+                    "bound. A loop is meant to give the relative pose to within 0.5 m (the run's test of a true "
+                    "loop, keyplaces.pipeline.LOOP_TRUE_TRANSLATION_M), so 2 sigma must fit in it. Weaker poses "
+                    "come from a far, narrow patch of inliers (sideways translation traded against rotation), or "
+                    "rest on a single near inlier that the loose geometry absorbed; leaving each inlier out in "
+                    "turn exposes the latter")
 
     # loop factors and consistency
     robust_kernel: Literal["huber", "cauchy"] = Field(
@@ -65,7 +74,7 @@ def get_verifier(config: LoopClosureConfig) -> LoopVerifier:
         ransac_iterations=config.ransac_iterations, pixel_sigma_px=config.pixel_sigma_px,
         disparity_sigma_px=config.disparity_sigma_px, depth_sigma_rel=config.depth_sigma_rel,
         covariance_inflation=config.covariance_inflation, floor_sigma_rad=config.floor_sigma_rad,
-        floor_sigma_m=config.floor_sigma_m,
+        floor_sigma_m=config.floor_sigma_m, max_translation_sigma_m=config.max_translation_sigma_m,
     )
 
 

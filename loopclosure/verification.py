@@ -2,7 +2,9 @@
 
 The candidate (an earlier key-place's representative keyframe) brings 3D points in its camera
 frame; the query brings keypoints. A pose that explains at least `min_inliers` matches within the
-RANSAC threshold is a loop; its relative pose and covariance become the loop factor.
+RANSAC threshold, and that its inliers determine well enough (the translation's standard deviation,
+with any one inlier left out, at most `max_translation_sigma_m`), is a loop; its relative pose and
+covariance become the loop factor.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ TOO_FEW_MATCHES = "too_few_matches"
 PNP_FAILED = "pnp_failed"
 TOO_FEW_INLIERS = "too_few_inliers"
 ILL_CONDITIONED = "ill_conditioned"
+WEAK_GEOMETRY = "weak_geometry"
 
 
 @dataclass
@@ -89,6 +92,7 @@ class Verification:
     reprojection_rms_px: float = float("nan")
     query_inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     candidate_inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    translation_sigma_m: float = float("nan")
 
 
 def match_descriptors(query: np.ndarray, candidate: np.ndarray, ratio: float = 0.8,
@@ -125,16 +129,15 @@ def match_descriptors(query: np.ndarray, candidate: np.ndarray, ratio: float = 0
     return query_idx, candidate_idx
 
 
-def pnp_covariance(points_q: np.ndarray, K: np.ndarray, sigma_px: float,
-                   point_covariances_q: np.ndarray | None = None) -> np.ndarray:
-    """(6, 6) covariance of T_candidate_query from the reprojection Jacobian.
+def pnp_information_terms(points_q: np.ndarray, K: np.ndarray, sigma_px: float,
+                           point_covariances_q: np.ndarray | None = None) -> np.ndarray:
+    """(M, 6, 6) each inlier's share J_i^T S_i^-1 J_i of the information of T_candidate_query.
 
     points_q: (M, 3) float64 inlier 3D points in the query camera frame. With T_c_q -> T_c_q Exp(xi)
     (xi = [w, v], rotation first), a point moves as x -> Exp(-xi) x ~ x + [x]x w - v, so each
     pixel's Jacobian is J_i = d(pi)/dx @ [[x]x, -I]. Each residual's covariance is
     S_i = sigma_px^2 I + d(pi)/dx C_i d(pi)/dx^T, C_i the point's (3, 3) covariance in the query
-    frame (point_covariances_q: (M, 3, 3), None for exact points); the result is
-    (sum_i J_i^T S_i^-1 J_i)^-1.
+    frame (point_covariances_q: (M, 3, 3), None for exact points).
     """
     x, y, z = points_q[:, 0], points_q[:, 1], points_q[:, 2]
     fx, fy = K[0, 0], K[1, 1]
@@ -155,8 +158,41 @@ def pnp_covariance(points_q: np.ndarray, K: np.ndarray, sigma_px: float,
     S = np.broadcast_to(sigma_px**2 * np.eye(2), (m, 2, 2)).copy()
     if point_covariances_q is not None:
         S += d_pi @ point_covariances_q @ d_pi.transpose(0, 2, 1)
-    information = np.einsum("mai,mab,mbj->ij", J, np.linalg.inv(S), J)
-    return np.linalg.inv(information)
+    return np.einsum("mai,mab,mbj->mij", J, np.linalg.inv(S), J)
+
+
+def pnp_covariance(points_q: np.ndarray, K: np.ndarray, sigma_px: float,
+                   point_covariances_q: np.ndarray | None = None) -> np.ndarray:
+    """(6, 6) covariance of T_candidate_query from the reprojection Jacobian: the inverse of the
+    summed `pnp_information_terms` (same arguments)."""
+    return np.linalg.inv(pnp_information_terms(points_q, K, sigma_px, point_covariances_q).sum(axis=0))
+
+
+def leave_one_out_covariances(information_terms: np.ndarray) -> np.ndarray:
+    """(M, 6, 6) covariance of the pose with inlier i left out, for each i; inf where the others
+    alone leave the pose undetermined (inlier i carries information no other inlier has).
+
+    information_terms: (M, 6, 6) from `pnp_information_terms`.
+    """
+    information = information_terms.sum(axis=0)
+    held_out = information[None] - information_terms
+    # A pose the remaining inliers do not determine has a (numerically) singular information.
+    eigenvalues = np.linalg.eigvalsh(held_out)
+    determined = eigenvalues[:, 0] > 1e-12 * np.maximum(eigenvalues[:, -1], 1e-300)
+    out = np.full(information_terms.shape, np.inf)
+    if determined.any():
+        out[determined] = np.linalg.inv(held_out[determined])
+    return out
+
+
+def translation_sigma(covariance: np.ndarray) -> np.ndarray:
+    """Largest standard deviation (metres) of the translation block of (..., 6, 6) covariances
+    (rotation first), inf for an infinite covariance."""
+    block = covariance[..., 3:, 3:]
+    finite = np.all(np.isfinite(block), axis=(-2, -1))
+    out = np.full(block.shape[:-2], np.inf)
+    out[finite] = np.sqrt(np.maximum(np.linalg.eigvalsh(block[finite])[..., -1], 0.0))
+    return out
 
 
 def depth_ray_covariances(points: np.ndarray, depth_sigma_m: np.ndarray) -> np.ndarray:
@@ -183,6 +219,15 @@ class LoopVerifier:
     diag(floor_sigma_rad^2 (x3), floor_sigma_m^2 (x3)) is added, for the errors the model leaves
     out (calibration, matching bias, a keypoint's detection scale). max_condition: reject a pose whose covariance is
     this ill-conditioned (points on a line).
+
+    max_translation_sigma_m: reject a pose (WEAK_GEOMETRY) whose translation its inliers do not
+    determine to this standard deviation (metres, worst direction), judged by the covariance of
+    the pose with any one inlier left out. The inliers of a far, narrow patch (a wall at 14 m seen
+    with a 12 cm stereo baseline: disparities of 2 px) trade sideways translation against rotation,
+    so the pose is honestly uncertain by most of a metre; and the one near point among them that
+    RANSAC took in (a mismatch the loose geometry can absorb) then decides the pose alone while
+    making the covariance look small. Leaving each inlier out in turn exposes that: a pose must
+    rest on at least two inliers that agree. None: no bound.
     """
 
     def __init__(self, min_inliers: int = 30, ratio: float = 0.8, mutual_check: bool = True,
@@ -190,7 +235,8 @@ class LoopVerifier:
                  ransac_iterations: int = 300, pixel_sigma_px: float = 1.0,
                  disparity_sigma_px: float = 0.5, depth_sigma_rel: float = 0.01,
                  covariance_inflation: float = 1.0, floor_sigma_rad: float = 0.002,
-                 floor_sigma_m: float = 0.01, max_condition: float = 1e12):
+                 floor_sigma_m: float = 0.01, max_condition: float = 1e12,
+                 max_translation_sigma_m: float | None = 0.25):
         if min_inliers < 4:
             raise ValueError(f"min_inliers={min_inliers}: PnP needs at least 4")
         if not 0 < ratio <= 1:
@@ -216,6 +262,9 @@ class LoopVerifier:
             raise ValueError(f"floor sigmas {floor_sigma_rad}, {floor_sigma_m}: expected >= 0")
         self.floor = np.diag([floor_sigma_rad**2] * 3 + [floor_sigma_m**2] * 3)
         self.max_condition = max_condition
+        if max_translation_sigma_m is not None and not max_translation_sigma_m > 0:
+            raise ValueError(f"max_translation_sigma_m={max_translation_sigma_m!r}: expected a positive number or None")
+        self.max_translation_sigma_m = max_translation_sigma_m
 
     def verify(self, query: KeyframeData, candidate: KeyframeData, calibration: Calibration) -> Verification:
         usable = np.flatnonzero(np.all(np.isfinite(candidate.points_c), axis=1) & (candidate.points_c[:, 2] > 0))
@@ -258,21 +307,30 @@ class LoopVerifier:
         T_q_c[:3, 3] = tvec.ravel()
         rms = float(np.sqrt(np.mean(residuals**2)))
         try:
-            covariance = self._covariance(object_points[inliers], T_q_c, calibration) * self.covariance_inflation \
-                + self.floor
+            terms = self._information_terms(object_points[inliers], T_q_c, calibration)
+            covariance = np.linalg.inv(terms.sum(axis=0)) * self.covariance_inflation + self.floor
         except np.linalg.LinAlgError:
             covariance = None
         if covariance is None or not np.all(np.isfinite(covariance)) or np.linalg.cond(covariance) > self.max_condition:
             return Verification(False, ILL_CONDITIONED, n_matches, len(inliers), reprojection_rms_px=rms)
+        held_out = leave_one_out_covariances(terms) * self.covariance_inflation + self.floor
+        sigma_m = float(translation_sigma(held_out).max())
+        if self.max_translation_sigma_m is not None and not sigma_m <= self.max_translation_sigma_m:
+            logger.debug("weak geometry: translation sigma %.3f m with one of %d inliers left out", sigma_m,
+                         len(inliers))
+            return Verification(False, WEAK_GEOMETRY, n_matches, len(inliers), reprojection_rms_px=rms,
+                                translation_sigma_m=sigma_m)
 
         return Verification(
             accepted=True, reason=ACCEPTED, n_matches=n_matches, n_inliers=len(inliers),
             T_candidate_query=np.linalg.inv(T_q_c), covariance=0.5 * (covariance + covariance.T),
             reprojection_rms_px=rms, query_inliers=query_idx[inliers], candidate_inliers=candidate_idx[inliers],
+            translation_sigma_m=sigma_m,
         )
 
 
-    def _covariance(self, points_c: np.ndarray, T_q_c: np.ndarray, calibration: Calibration) -> np.ndarray:
+    def _information_terms(self, points_c: np.ndarray, T_q_c: np.ndarray, calibration: Calibration) -> np.ndarray:
+        """(M', 6, 6) information of each inlier in front of the query camera (`pnp_information_terms`)."""
         in_front = points_c @ T_q_c[2, :3] + T_q_c[2, 3] > 0
         points_c = points_c[in_front]
         z = points_c[:, 2]
@@ -283,7 +341,7 @@ class LoopVerifier:
         R = T_q_c[:3, :3]
         point_covariances_q = R @ depth_ray_covariances(points_c, depth_sigma) @ R.T
         points_q = points_c @ R.T + T_q_c[:3, 3]
-        return pnp_covariance(points_q, calibration.K, self.pixel_sigma_px, point_covariances_q)
+        return pnp_information_terms(points_q, calibration.K, self.pixel_sigma_px, point_covariances_q)
 
 
 def _reprojection_errors(object_points, image_points, K, distortion, rvec, tvec) -> np.ndarray:

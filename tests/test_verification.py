@@ -11,10 +11,14 @@ from keyplaces.loopclosure.verification import (
     TOO_FEW_FEATURES,
     TOO_FEW_INLIERS,
     TOO_FEW_MATCHES,
+    WEAK_GEOMETRY,
     KeyframeData,
     LoopVerifier,
+    leave_one_out_covariances,
     match_descriptors,
     pnp_covariance,
+    pnp_information_terms,
+    translation_sigma,
     verify_loop,
 )
 from keyplaces.types import Calibration
@@ -205,3 +209,98 @@ def test_config_factory_builds_a_working_verifier():
         LoopClosureConfig(robust_kernel="tukey")
     with pytest.raises(ValidationError):
         LoopClosureConfig(unknown_key=1)
+
+
+# The synthetic world's stereo camera: 320x240, a 12 cm baseline, so a wall 14 m away has 2 px of disparity.
+STEREO = Calibration(fx=228.5, fy=228.5, cx=159.5, cy=119.5, width=320, height=240, baseline_m=0.12)
+T_BEHIND = pose([0, 0, 0], [0, 0, -5.0])  # the query 5 m behind the candidate, looking the same way
+
+
+def project_stereo(points_c):
+    return points_c[:, :2] / points_c[:, 2:3] * [STEREO.fx, STEREO.fy] + [STEREO.cx, STEREO.cy]
+
+
+def far_wall_pair(T_c_q, n=45, extra=None, n_outliers=0, seed=0):
+    """A wall patch 13-15 m from the candidate, seen in a 60x30 px window (weak geometry), plus
+    `extra` = ((K, 3) candidate points, (K, 2) query pixels) and random outlier matches.
+    Returns (query, candidate)."""
+    rng = np.random.default_rng(seed)
+    uv_c = np.column_stack([rng.uniform(130, 190, n), rng.uniform(100, 130, n)])
+    z = rng.uniform(13, 15, n)
+    points_c = np.column_stack([(uv_c[:, 0] - STEREO.cx) * z / STEREO.fx, (uv_c[:, 1] - STEREO.cy) * z / STEREO.fy, z])
+    T_q_c = np.linalg.inv(T_c_q)
+    uv_q = project_stereo(points_c @ T_q_c[:3, :3].T + T_q_c[:3, 3]) + rng.normal(0, 0.5, (n, 2))
+    if extra is not None:
+        points_c = np.vstack([points_c, extra[0]])
+        uv_c = np.vstack([uv_c, project_stereo(extra[0])])
+        uv_q = np.vstack([uv_q, extra[1]])
+    points_c = np.vstack([points_c, np.column_stack([rng.uniform(-3, 3, (n_outliers, 2)), rng.uniform(3, 15, n_outliers)])])
+    uv_c = np.vstack([uv_c, rng.uniform([0, 0], [STEREO.width, STEREO.height], (n_outliers, 2))])
+    uv_q = np.vstack([uv_q, rng.uniform([0, 0], [STEREO.width, STEREO.height], (n_outliers, 2))])
+    descriptors = rng.integers(0, 256, (len(points_c), 32), dtype=np.uint8)
+    query = KeyframeData(uv_q, flip_bits(descriptors, 10, rng), np.full(points_c.shape, np.nan), frame_id=1)
+    return query, KeyframeData(uv_c, descriptors, points_c, frame_id=0)
+
+
+def sideways_along_the_wall(query, candidate, dx):
+    """T_c_q moved dx metres sideways from T_BEHIND and turned so the wall stays in place: the pose
+    the wall's points barely tell from the true one."""
+    from scipy.optimize import least_squares
+
+    def residuals(p):
+        T_q_c = np.linalg.inv(pose(p[:3], [dx, p[3], p[4]]))
+        return (project_stereo(candidate.points_c @ T_q_c[:3, :3].T + T_q_c[:3, 3]) - query.keypoints).ravel()
+
+    p = least_squares(residuals, np.array([0, 0, 0, 0, -5.0])).x
+    return pose(p[:3], [dx, p[3], p[4]])
+
+
+def test_a_far_narrow_patch_is_weak_geometry():
+    """Every point within the RANSAC threshold, the pose within 0.15 m, yet its own covariance
+    says it is uncertain by more than the bound: rejected, with the figure reported."""
+    query, candidate = far_wall_pair(T_BEHIND)
+    unbounded = LoopVerifier(max_translation_sigma_m=None).verify(query, candidate, STEREO)
+    assert unbounded.accepted and unbounded.n_inliers == 45
+    assert unbounded.translation_sigma_m > 0.4
+    result = LoopVerifier().verify(query, candidate, STEREO)
+    assert not result.accepted and result.reason == WEAK_GEOMETRY and result.T_candidate_query is None
+    assert result.translation_sigma_m == pytest.approx(unbounded.translation_sigma_m)
+    assert LoopVerifier(max_translation_sigma_m=0.6).verify(query, candidate, STEREO).accepted
+
+
+def test_a_near_mismatch_absorbed_by_weak_geometry_is_rejected():
+    """The synthetic world's failure: one wrong near point fits a pose 0.7 m sideways that the far
+    wall cannot rule out; RANSAC takes it in and the pose follows it."""
+    query, candidate = far_wall_pair(T_BEHIND)
+    near_point = np.array([[2.0, 1.5, 4.0]])
+    T_wrong_q_c = np.linalg.inv(sideways_along_the_wall(query, candidate, 0.7))
+    near_pixel = project_stereo(near_point @ T_wrong_q_c[:3, :3].T + T_wrong_q_c[:3, 3])
+    query, candidate = far_wall_pair(T_BEHIND, extra=(near_point, near_pixel), n_outliers=25, seed=0)
+    unbounded = LoopVerifier(max_translation_sigma_m=None).verify(query, candidate, STEREO)
+    assert unbounded.accepted and unbounded.n_inliers == 46  # the wall and the mismatch
+    assert np.linalg.norm(unbounded.T_candidate_query[:3, 3] - T_BEHIND[:3, 3]) > 0.5
+    result = LoopVerifier().verify(query, candidate, STEREO)
+    assert not result.accepted and result.reason == WEAK_GEOMETRY
+
+
+def test_the_bound_keeps_well_spread_loops():
+    query, candidate, _ = synthetic_pair(T_TRUE, outlier_fraction=0.3, seed=10)
+    result = LoopVerifier().verify(query, candidate, CALIB)
+    assert result.accepted and result.translation_sigma_m < 0.05
+
+
+def test_leave_one_out_covariances_match_refitting_without_each_point():
+    rng = np.random.default_rng(11)
+    points_q = np.column_stack([rng.uniform(-5, 5, 12), rng.uniform(-2, 2, 12), rng.uniform(4, 20, 12)])
+    terms = pnp_information_terms(points_q, CALIB.K, 1.0)
+    held_out = leave_one_out_covariances(terms)
+    for i in range(len(points_q)):
+        expected = pnp_covariance(np.delete(points_q, i, axis=0), CALIB.K, 1.0)
+        np.testing.assert_allclose(held_out[i], expected, rtol=1e-6, atol=1e-12)
+    assert np.all(translation_sigma(held_out) >= translation_sigma(np.linalg.inv(terms.sum(axis=0))))
+    # Three points (six equations) determine a pose, two do not: each one left out, unbounded.
+    three = pnp_information_terms(points_q[:3], CALIB.K, 1.0)
+    assert np.isfinite(translation_sigma(np.linalg.inv(three.sum(axis=0))))
+    assert np.all(np.isinf(translation_sigma(leave_one_out_covariances(three))))
+    with pytest.raises(ValueError, match="max_translation_sigma_m"):
+        LoopVerifier(max_translation_sigma_m=0.0)
