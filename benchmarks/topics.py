@@ -3,6 +3,7 @@
     python3 benchmarks/topics.py            # the grid: K 10/20/30/50 x 5,000/10,000 words
     python3 benchmarks/topics.py --quick    # K 10 and 50 at 5,000 words, 5 fold-ins
     python3 benchmarks/topics.py --window-max-iter 2   # the grid with step 4's window EM capped
+    python3 benchmarks/topics.py --option window_new_doc_iter=4 --no-lda   # any TopicsConfig field; IpLSI only
     python3 benchmarks/topics.py --synthetic [--stride 1] [--figure OUT.png]   # end to end only
 
 Part 1, the grid: a planted place stream (places of 40 frames, a 500-document window, 50-document
@@ -66,7 +67,7 @@ def timed_stream(model, X: np.ndarray, eps: float) -> dict:
 
 
 def grid_row(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, eps: float, seed: int = 0,
-             window_max_iter: int | None = None) -> dict:
+             options: dict | None = None, with_lda: bool = True) -> dict:
     n_docs = WINDOW + FOLD_IN * n_fold_ins
     n_places = max(n_topics, 5)
     stream = planted_place_stream(n_places=n_places, frames_per_place=FRAMES_PER_PLACE,
@@ -74,18 +75,18 @@ def grid_row(n_topics: int, n_words: int, doc_length: int, n_fold_ins: int, eps:
                                   n_topics=n_topics, n_words=n_words, doc_length=doc_length, seed=seed)
     X, visits = stream.X[:n_docs], _visits(stream.place_labels[:n_docs])
     row = {"K": n_topics, "words": n_words, "nnz/doc": X.nnz / n_docs}
-    options = {} if window_max_iter is None else {"window_max_iter": window_max_iter}
-    ours = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, **options), seed), X, eps)
-    peer = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, model="lda"), seed), X, eps)
+    ours = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, **(options or {})), seed), X, eps)
     fold_ins = ours["model"].updates_[1:]
     row.update({"init_ms": ours["initial_ms"], "init_iter": len(ours["model"].updates_[0]["em_history"]),
                 "fold_med_ms": float(np.median(ours["fold_in_ms"])), "fold_max_ms": float(np.max(ours["fold_in_ms"])),
                 "win_iter_med": float(np.median([len(u["em_history"]) for u in fold_ins])),
                 "places_med_ms": float(np.median(ours["places_ms"])), "places_max_ms": float(np.max(ours["places_ms"])),
-                "ARI": adjusted_rand_score(visits, ours["discovery"].frame_labels()),
-                "lda_init_ms": peer["initial_ms"], "lda_fold_med_ms": float(np.median(peer["fold_in_ms"])),
-                "lda_fold_max_ms": float(np.max(peer["fold_in_ms"])),
-                "lda_ARI": adjusted_rand_score(visits, peer["discovery"].frame_labels())})
+                "ARI": adjusted_rand_score(visits, ours["discovery"].frame_labels())})
+    if with_lda:
+        peer = timed_stream(make_topic_model(TopicsConfig(n_topics=n_topics, model="lda"), seed), X, eps)
+        row.update({"lda_init_ms": peer["initial_ms"], "lda_fold_med_ms": float(np.median(peer["fold_in_ms"])),
+                    "lda_fold_max_ms": float(np.max(peer["fold_in_ms"])),
+                    "lda_ARI": adjusted_rand_score(visits, peer["discovery"].frame_labels())})
     return row
 
 
@@ -224,6 +225,9 @@ def main() -> None:
     parser.add_argument("--figure", default=None)
     parser.add_argument("--window-max-iter", type=int, default=None,
                         help="IpLSI step 4 window EM iterations at most (default: TopicsConfig's)")
+    parser.add_argument("--option", action="append", default=[], metavar="FIELD=VALUE",
+                        help="an IpLSI TopicsConfig field for the grid (repeatable)")
+    parser.add_argument("--no-lda", action="store_true", help="the grid without the online-LDA peer")
     args = parser.parse_args()
     PLACES["clustering"] = args.clustering
     if args.synthetic:
@@ -231,21 +235,30 @@ def main() -> None:
         return
     topics, words = ((10, 50), (5000,)) if args.quick else ((10, 20, 30, 50), (5000, 10000))
     n_fold_ins = args.fold_ins or (5 if args.quick else 10)
-    config = TopicsConfig(**({} if args.window_max_iter is None else {"window_max_iter": args.window_max_iter}))
+    options = dict(option.split("=", 1) for option in args.option)
+    if args.window_max_iter is not None:
+        options["window_max_iter"] = args.window_max_iter
+    config = TopicsConfig(**options)
+    options = config.model_dump(include=set(options))
     print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
           f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
-          f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
+          f"{config.window_max_iter} iterations (tol {config.window_tol:g}) after "
+          f"{config.window_new_doc_iter} over the new documents only, steps 2-3 at most "
           f"{config.fold_in_max_iter}; E-step products in {config.precision}; places by {args.clustering.upper()}, "
           f"MinPts 5" + (f", Eps {args.eps}" if args.clustering == "dbscan" else ""))
     header = ("K", "words", "nnz/doc", "init_ms", "init_iter", "fold_med_ms", "fold_max_ms", "win_iter_med",
-              "places_med_ms", "places_max_ms", "ARI", "lda_init_ms", "lda_fold_med_ms", "lda_fold_max_ms", "lda_ARI")
+              "places_med_ms", "places_max_ms", "ARI")
+    if not args.no_lda:
+        header += ("lda_init_ms", "lda_fold_med_ms", "lda_fold_max_ms", "lda_ARI")
     print(" ".join(f"{h:>15}" for h in header), flush=True)
     for n_words in words:
         for n_topics in topics:
-            row = grid_row(n_topics, n_words, args.doc_length, n_fold_ins, args.eps,
-                           window_max_iter=args.window_max_iter)
+            row = grid_row(n_topics, n_words, args.doc_length, n_fold_ins, args.eps, options=options,
+                           with_lda=not args.no_lda)
             print(" ".join(f"{row[h]:>15.2f}" if isinstance(row[h], float) else f"{row[h]:>15}" for h in header),
                   flush=True)
+    if args.no_lda:
+        return
     print("\nPeer on a planted route (3 laps x 6 places of 40-160 frames, 1,942 frames, 120 tokens, K = 6):")
     rows = peer_comparison()
     header = list(rows[0])

@@ -35,6 +35,9 @@ class TopicsConfig(StrictModel):
                                  "ARI at K=20/10k words 0.83 -> 0.78, and the synthetic run's segmentation "
                                  "ARI 0.266 -> 0.259 (1) / 0.188 (2)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
+    window_new_doc_iter: int = Field(0, ge=0, description="step 4's EM iterations over the new documents only, "
+                                     "before the window's: the old documents' posteriors held (incremental EM, "
+                                     "Neal & Hinton 1998), each costs about a tenth of a window iteration")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
         "log-likelihood sums stay float64); float32 halves their memory traffic")
