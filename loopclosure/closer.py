@@ -57,7 +57,9 @@ class LoopCandidate:
 
     query_frame, candidate_frame: the frames of the two key-places' representative keyframes, the
     views that were matched. T_candidate_query: (4, 4) the verified pose of the query keyframe in
-    the candidate keyframe's frame, None when the geometric check found none.
+    the candidate keyframe's frame, None when the geometric check found none. translation_sigma_m:
+    how well the check's inliers fix that pose's translation (`Verification.translation_sigma_m`),
+    None when it got no pose that far.
     """
 
     query_keyplace: int
@@ -70,6 +72,7 @@ class LoopCandidate:
     accepted: bool = False
     reason: str = ""
     chi2: float | None = None
+    translation_sigma_m: float | None = None
     T_candidate_query: np.ndarray | None = None
 
     def to_json(self) -> dict:
@@ -183,6 +186,8 @@ class LoopCloser:
                 continue
             check = self.verifier.verify(entry.keyframe, other.keyframe, self.calibration)
             candidate.n_matches, candidate.n_inliers = check.n_matches, check.n_inliers
+            if np.isfinite(check.translation_sigma_m):
+                candidate.translation_sigma_m = float(check.translation_sigma_m)
             if not check.accepted:
                 candidate.reason = check.reason
                 continue

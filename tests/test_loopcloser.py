@@ -108,6 +108,8 @@ def test_true_revisit_closes_the_loop_and_reduces_drift():
     accepted = [c for c in results if c.accepted]
     assert [c.candidate_keyplace for c in accepted] == [0]
     assert accepted[0].n_inliers >= 30
+    assert 0 < accepted[0].translation_sigma_m <= lc.verifier.max_translation_sigma_m
+    assert accepted[0].to_json()["translation_sigma_m"] == accepted[0].translation_sigma_m
     after = position_error(graph, gt)
     assert after[last] < 0.1 * before[last]
     assert after.mean() < 0.5 * before.mean()
