@@ -30,14 +30,16 @@ class TopicsConfig(StrictModel):
     fold_in_max_iter: int = Field(10, ge=1, description="EM iterations of steps 2 and 3 (new documents, new words)")
     fold_in_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending steps 2 and 3")
     window_max_iter: int = Field(5, ge=1, description="EM iterations on the window in step 4 (the paper: 5-15; "
-                                 "warm-started, K <= 10 converges in 2-5, larger K keeps creeping). Capped at 1 "
-                                 "or 2 a fold-in costs about half, but the places suffer: benchmarks/topics.py "
-                                 "ARI at K=20/10k words 0.83 -> 0.78, and the synthetic run's segmentation "
-                                 "ARI 0.266 -> 0.259 (1) / 0.188 (2)")
+                                 "warm-started, K <= 10 converges in 2-5, larger K keeps creeping). Each costs "
+                                 "about 20 ms at K=50/10k words; capped at 1 a fold-in costs about a third, but "
+                                 "the places suffer: benchmarks/topics.py ARI at K=20/30/50 x 10k words "
+                                 "0.96/0.72/0.45 -> 0.87/0.68/0.40")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     window_new_doc_iter: int = Field(0, ge=0, description="step 4's EM iterations over the new documents only, "
                                      "before the window's: the old documents' posteriors held (incremental EM, "
-                                     "Neal & Hinton 1998), each costs about a tenth of a window iteration")
+                                     "Neal & Hinton 1998), each costs about a quarter of a window iteration "
+                                     "(its M-step is the window's); 4 of them before 1 window iteration "
+                                     "keep the places no better than 1 window iteration alone")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
         "log-likelihood sums stay float64); float32 halves their memory traffic")

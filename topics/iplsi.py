@@ -14,8 +14,9 @@ batch pLSI; every later batch of `fold_in` documents updates the model in the pa
    whole window until the relative change of log-likelihood falls below `window_tol` (at most
    `window_max_iter` iterations). Optionally (`window_new_doc_iter`, off by default) that EM is
    preceded by incremental-EM iterations over the new documents only, the old documents'
-   posteriors held (Neal & Hinton 1998): each costs about a tenth of a window iteration, but on
-   benchmarks/topics.py they did not keep the places' ARI of the window iterations they replace.
+   posteriors held (Neal & Hinton 1998): each costs about a quarter of a window iteration (the
+   E-step is a tenth, the M-step over all words is the window's), but on benchmarks/topics.py they
+   did not keep the places' ARI of the window iterations they replace.
 
 The blocks are the posteriors steps 1-3 already hold, as the paper's step 4 says ("calculated in
 Steps (1)-(3)"): old docs x old words are those of the previous update's last window E-step, its
