@@ -3,7 +3,7 @@
     python3 benchmarks/topics.py            # the grid: K 10/20/30/50 x 5,000/10,000 words
     python3 benchmarks/topics.py --quick    # K 10 and 50 at 5,000 words, 5 fold-ins
     python3 benchmarks/topics.py --window-max-iter 2   # the grid with step 4's window EM capped
-    python3 benchmarks/topics.py --option window_new_doc_iter=4 --no-lda   # any TopicsConfig field; IpLSI only
+    python3 benchmarks/topics.py --option fold_in_max_iter=5 --no-lda   # any TopicsConfig field; IpLSI only
     python3 benchmarks/topics.py --synthetic [--stride 1] [--figure OUT.png]   # end to end only
 
 Part 1, the grid: a planted place stream (places of 40 frames, a 500-document window, 50-document
@@ -242,8 +242,7 @@ def main() -> None:
     options = config.model_dump(include=set(options))
     print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
           f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
-          f"{config.window_max_iter} iterations (tol {config.window_tol:g}) after "
-          f"{config.window_new_doc_iter} over the new documents only, steps 2-3 at most "
+          f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
           f"{config.fold_in_max_iter}; E-step products in {config.precision}; places by {args.clustering.upper()}, "
           f"MinPts 5" + (f", Eps {args.eps}" if args.clustering == "dbscan" else ""))
     header = ("K", "words", "nnz/doc", "init_ms", "init_iter", "fold_med_ms", "fold_max_ms", "win_iter_med",

@@ -288,8 +288,8 @@ def test_step_4_old_block_from_the_kept_e_step_equals_its_staying_documents_shar
     np.testing.assert_allclose(n_wz_remapped[permutation], n_wz, rtol=1e-12, atol=1e-300)
 
 
-@pytest.mark.parametrize("remap, new_doc_iter", [(False, 0), (True, 0), (True, 2)])
-def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap, new_doc_iter):
+@pytest.mark.parametrize("remap", [False, True])
+def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap):
     # The state holds step 4's kept E-step, including the vocabulary remap composed since it ran
     # (the case a map file resumed between a vocabulary update and the next fold-in hits).
     from keyplaces.state import read_state, write_state
@@ -298,7 +298,7 @@ def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap,
     n_words = stream.X.shape[1]
     update = _merge_words_update(n_words, 3, 10)
     later = (stream.X[350:] @ update.gamma.T).tocsr() if remap else stream.X[350:]
-    make = lambda: IncrementalPLSI(5, window=300, fold_in=50, window_new_doc_iter=new_doc_iter, seed=0)
+    make = lambda: IncrementalPLSI(5, window=300, fold_in=50, seed=0)
     uninterrupted = feed(make(), stream.X[:350])
     if remap:
         uninterrupted.remap_words(update)
@@ -330,30 +330,3 @@ def test_window_em_from_the_kept_blocks_never_decreases_the_log_likelihood(strea
         history = np.array(update["em_history"])
         assert history.size == 15
         assert np.all(np.diff(history) >= -slack * np.abs(history[1:])), update
-
-
-def test_new_document_iterations_never_decrease_the_free_energy(stream):
-    # Step 4's optional iterations over the new documents hold the old documents' posteriors
-    # (incremental EM): the free energy, the new documents' log-likelihood plus the old documents'
-    # expected log p(w|z) (their sum_wz n(w,z) log p(w|z); their other terms stay constant), must
-    # never decrease, and the model must stay a proper one.
-    from keyplaces.topics.em import SparseCounts, log_likelihood, normalise_columns, normalise_rows
-
-    model = feed(IncrementalPLSI(5, window=300, fold_in=50, window_new_doc_iter=1, seed=0), stream.X[:300])
-    kept = model._last_window_e_step
-    n_wz_old = kept.expected.n_wz
-    X_new = stream.X[300:350]
-    new_counts = SparseCounts(X_new, np.float64)
-    theta_new, phi = normalise_rows(np.ones((50, 5))), normalise_columns(n_wz_old + 1e-3 * X_new.T @ np.ones((50, 5)))
-    free_energy = []
-    for _ in range(12):
-        used = (n_wz_old > 0) & (phi > 0)  # phi's flush zeroes entries below 1e-100 (negligible terms)
-        free_energy.append(log_likelihood(X_new, theta_new, phi) + np.sum(n_wz_old[used] * np.log(phi[used])))
-        theta_new, phi, history = model._new_documents_em(new_counts, n_wz_old, theta_new, phi)
-        assert len(history) == 1
-    assert np.all(np.diff(free_energy) >= -1e-9 * np.abs(free_energy[1:]))
-    assert free_energy[-1] > free_energy[0]
-    np.testing.assert_allclose(phi.sum(axis=0), 1.0, rtol=1e-12)
-    np.testing.assert_allclose(theta_new.sum(axis=1), 1.0, rtol=1e-12)
-    model = feed(IncrementalPLSI(5, window=300, fold_in=50, window_new_doc_iter=3, seed=0), stream.X[:400])
-    assert [len(u["new_doc_history"]) for u in model.updates_[1:]] == [3, 3]

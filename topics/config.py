@@ -35,11 +35,6 @@ class TopicsConfig(StrictModel):
                                  "the places suffer: benchmarks/topics.py ARI at K=20/30/50 x 10k words "
                                  "0.96/0.72/0.45 -> 0.87/0.68/0.40")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
-    window_new_doc_iter: int = Field(0, ge=0, description="step 4's EM iterations over the new documents only, "
-                                     "before the window's: the old documents' posteriors held (incremental EM, "
-                                     "Neal & Hinton 1998), each costs about a quarter of a window iteration "
-                                     "(its M-step is the window's); 4 of them before 1 window iteration "
-                                     "keep the places no better than 1 window iteration alone")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
         "log-likelihood sums stay float64); float32 halves their memory traffic")

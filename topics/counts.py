@@ -40,8 +40,9 @@ def with_n_words(X: sp.csr_matrix, n_words: int) -> sp.csr_matrix:
 
 
 def keep_columns(X: sp.csr_matrix, keep: np.ndarray) -> sp.csr_matrix:
-    """X without the entries of the columns where the (n_words,) bool mask `keep` is False."""
-    out = (X @ sp.diags(keep.astype(np.float64))).tocsr()
-    out.eliminate_zeros()
-    out.sort_indices()
-    return out
+    """X without the entries of the columns where the (n_words,) bool mask `keep` is False (CSR X;
+    the kept entries in their order, no product)."""
+    entry_kept = keep[X.indices]
+    kept_before = np.zeros(entry_kept.size + 1, X.indptr.dtype)
+    np.cumsum(entry_kept, out=kept_before[1:])
+    return sp.csr_matrix((X.data[entry_kept], X.indices[entry_kept], kept_before[X.indptr]), shape=X.shape)

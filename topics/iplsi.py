@@ -12,11 +12,7 @@ batch pLSI; every later batch of `fold_in` documents updates the model in the pa
 4. p(z|w,d) is assembled from the blocks (old docs x old words, new docs x old words, new docs x
    new words; old docs x new words is zero), p(w|z) and p(z|d) follow from it, and EM runs on the
    whole window until the relative change of log-likelihood falls below `window_tol` (at most
-   `window_max_iter` iterations). Optionally (`window_new_doc_iter`, off by default) that EM is
-   preceded by incremental-EM iterations over the new documents only, the old documents'
-   posteriors held (Neal & Hinton 1998): each costs about a quarter of a window iteration (the
-   E-step is a tenth, the M-step over all words is the window's), but on benchmarks/topics.py they
-   did not keep the places' ARI of the window iterations they replace.
+   `window_max_iter` iterations).
 
 The blocks are the posteriors steps 1-3 already hold, as the paper's step 4 says ("calculated in
 Steps (1)-(3)"): old docs x old words are those of the previous update's last window E-step, its
@@ -39,12 +35,10 @@ import numpy as np
 import scipy.sparse as sp
 from keyplaces.topics.buffer import BufferedWindowModel
 from keyplaces.topics.config import TopicsConfig
-from keyplaces.topics.counts import as_counts, with_n_words
+from keyplaces.topics.counts import as_counts, keep_columns, with_n_words
 from keyplaces.topics.em import (
     ExpectedCounts,
     SparseCounts,
-    converged,
-    e_step,
     fold_in_words,
     normalise_columns,
     normalise_rows,
@@ -69,14 +63,6 @@ def _rows_from(X: sp.csr_matrix, start: int) -> sp.csr_matrix:
     first = X.indptr[start]
     return sp.csr_matrix((X.data[first:], X.indices[first:], X.indptr[start:] - first),
                          shape=(X.shape[0] - start, X.shape[1]))
-
-
-def _in_columns(X: sp.csr_matrix, keep: np.ndarray) -> sp.csr_matrix:
-    """X's entries in the columns where the (n_words,) bool mask `keep` is True (the others dropped)."""
-    entry_kept = keep[X.indices]
-    kept_before = np.zeros(entry_kept.size + 1, X.indptr.dtype)
-    np.cumsum(entry_kept, out=kept_before[1:])
-    return sp.csr_matrix((X.data[entry_kept], X.indices[entry_kept], kept_before[X.indptr]), shape=X.shape)
 
 
 @dataclass
@@ -124,8 +110,7 @@ class IncrementalPLSI(BufferedWindowModel):
     def __init__(self, n_topics: int = 10, window: int = 500, fold_in: int = 50,
                  initial_size: int | None = None, init_max_iter: int = 200, init_tol: float = 1e-6,
                  fold_in_max_iter: int = 10, fold_in_tol: float = 1e-4, window_max_iter: int = 5,
-                 window_tol: float = 1e-4, window_new_doc_iter: int = 0, precision: str = "float32",
-                 seed: int = 0):
+                 window_tol: float = 1e-4, precision: str = "float32", seed: int = 0):
         self.n_topics = n_topics
         self.window = window
         self.fold_in = fold_in
@@ -136,7 +121,6 @@ class IncrementalPLSI(BufferedWindowModel):
         self.fold_in_tol = fold_in_tol
         self.window_max_iter = window_max_iter
         self.window_tol = window_tol
-        self.window_new_doc_iter = window_new_doc_iter
         self.precision = precision
         self.seed = seed
         self._init_buffer()
@@ -231,7 +215,7 @@ class IncrementalPLSI(BufferedWindowModel):
         clock.append(time.process_time())
 
         # Step 2: fold in the new documents over the old words, p(w_old|z) fixed.
-        new_old_counts = self._counts(_in_columns(X_batch, old_words))
+        new_old_counts = self._counts(keep_columns(X_batch, old_words))
         theta_new = normalise_rows(np.zeros((X_batch.shape[0], K)))
         theta_new, _, fold_history, new_block = run_em(
             new_old_counts, theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
@@ -263,12 +247,8 @@ class IncrementalPLSI(BufferedWindowModel):
         X_window = sp.vstack([X_old, X_batch], format="csr")
         window_counts = self._counts(X_window)
         clock.append(time.process_time())
-        theta, phi = normalise_rows(n_dz), normalise_columns(n_wz)
-        new_doc_history: list[float] = []
-        if self.window_new_doc_iter:
-            theta[X_old.shape[0]:], phi, new_doc_history = self._new_documents_em(
-                self._counts(with_n_words(X_batch, n_words)), n_wz_old, theta[X_old.shape[0]:], phi)
-        theta, phi, history, last = run_em(window_counts, theta, phi, self.window_max_iter, self.window_tol)
+        theta, phi, history, last = run_em(window_counts, normalise_rows(n_dz), normalise_columns(n_wz),
+                                           self.window_max_iter, self.window_tol)
         clock.append(time.process_time())
 
         self.X_, self.p_z_d_, self.p_w_z_ = X_window, theta, phi
@@ -280,24 +260,8 @@ class IncrementalPLSI(BufferedWindowModel):
                      word_iterations, len(history))
         return {"kind": "fold_in", "n_docs": X_batch.shape[0], "n_removed": n_removed,
                 "n_new_words": int(new_word_ids.size), "fold_in_iterations": len(fold_history),
-                "word_iterations": word_iterations, "em_history": history, "new_doc_history": new_doc_history,
+                "word_iterations": word_iterations, "em_history": history,
                 "step_cpu_seconds": np.diff(clock).tolist()}
-
-    def _new_documents_em(self, new_counts: SparseCounts, n_wz_old: np.ndarray, theta_new: np.ndarray,
-                          phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
-        """Incremental EM (Neal & Hinton 1998) on the window with the old documents' posteriors held:
-        each iteration E-steps only the new documents (new_counts, (n_new, n_words_)) and the M-step
-        adds their expected word counts to the old documents' n_wz_old (n_words_, K). The window's
-        free energy never decreases. Returns (theta_new, phi, the new documents' log-likelihoods)."""
-        history: list[float] = []
-        for _ in range(self.window_new_doc_iter):
-            expected = e_step(new_counts, theta_new, phi)
-            history.append(expected.log_likelihood)
-            theta_new = normalise_rows(expected.n_dz)
-            phi = normalise_columns(n_wz_old + expected.n_wz)
-            if converged(history, self.window_tol):
-                break
-        return theta_new, phi, history
 
     def _kept_old_block(self, kept: _KeptEStep, n_removed: int, old_words: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray]:
@@ -328,5 +292,4 @@ def make_topic_model(config: TopicsConfig, run_seed: int = 0):
         initial_size=config.initial_size, init_max_iter=config.init_max_iter,
         init_tol=config.init_tol, fold_in_max_iter=config.fold_in_max_iter,
         fold_in_tol=config.fold_in_tol, window_max_iter=config.window_max_iter,
-        window_tol=config.window_tol, window_new_doc_iter=config.window_new_doc_iter, precision=config.precision,
-        seed=run_seed if config.seed is None else config.seed)
+        window_tol=config.window_tol, precision=config.precision, seed=run_seed if config.seed is None else config.seed)
