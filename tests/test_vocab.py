@@ -390,3 +390,4 @@ def test_update_helpers_equal_their_reference_forms():
         reference, grown = reference.take_concat(keep, batch), store.keep_and_append(keep, batch)
         for a, b in zip((reference.n, reference.mean, reference.m2), (grown.n, grown.mean, grown.m2)):
             np.testing.assert_array_equal(a, b)
+        assert store.nbytes() == reference.nbytes()  # the rows in use, not the reserved capacity
