@@ -6,7 +6,8 @@ Runs the slam front end on the KITTI clip and on the synthetic office world (3 l
 feeds its ended tracks to an OnlineVocabulary and indexes every frame, on one thread (OpenCV,
 OpenMP and BLAS). Prints: indexing time per frame (wall and CPU, median and p90, features per
 frame; and per stage, the last frames replayed with the final vocabulary), every update (frame,
-new tracks, words, seconds), words / leaves / memory / match rate over time, and on the synthetic world the place recognition (revisit: camera within 2 m and 30
+new tracks, words, seconds), words / leaves / memory / match rate over time, and on the synthetic
+world the place recognition (revisit: camera within 2 m and 30
 degrees of a frame at least 100 frames earlier; keyplaces.evaluation) of OVV against a static
 k-means vocabulary of the same size trained on another synthetic world (seed 1) and on the real clips
 (KITTI 00, 06, EuRoC), and OVV with the merge-only Γ and with every frame re-quantised by its final words.
