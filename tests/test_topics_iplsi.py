@@ -298,8 +298,7 @@ def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap)
     n_words = stream.X.shape[1]
     update = _merge_words_update(n_words, 3, 10)
     later = (stream.X[350:] @ update.gamma.T).tocsr() if remap else stream.X[350:]
-    make = lambda: IncrementalPLSI(5, window=300, fold_in=50, seed=0)
-    uninterrupted = feed(make(), stream.X[:350])
+    uninterrupted = feed(IncrementalPLSI(5, window=300, fold_in=50, seed=0), stream.X[:350])
     if remap:
         uninterrupted.remap_words(update)
     arrays, meta = topic_model_state_arrays(uninterrupted)
@@ -307,7 +306,7 @@ def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap)
     assert any(name.startswith("kept_X") for name in arrays) == remap
     path = write_state(tmp_path / "topics.npz", {"topics": meta}, arrays)
     header, saved = read_state(path)
-    resumed = restore_topic_model(make(), saved, header["topics"])
+    resumed = restore_topic_model(IncrementalPLSI(5, window=300, fold_in=50, seed=0), saved, header["topics"])
     assert (resumed._last_window_e_step.gamma is not None) == remap
     feed(uninterrupted, later)
     feed(resumed, later)
