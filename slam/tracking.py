@@ -215,8 +215,9 @@ def refine_pose_stereo(points_w: np.ndarray, keypoints: np.ndarray, u_right: np.
         norm = np.sqrt(err2)
         k = np.sqrt(chi2_stereo)
         w = np.where(norm <= k, 1.0, k / np.maximum(norm, 1e-12)) * front
-        H = np.einsum("m,mri,mrj->ij", w, J, J)
-        g = np.einsum("m,mri,mr->i", w, J, r)
+        wJ = w[:, None, None] * J
+        H = np.einsum("mri,mrj->ij", wJ, J)
+        g = np.einsum("mri,mr->i", wJ, r)
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
