@@ -137,3 +137,38 @@ def test_local_q_grows_on_every_accepted_merge_and_local_scatter_is_exact():
     between, within = batch_scatter(words.n, words.mean, words.m2)
     assert criterion.between_ == pytest.approx(between, rel=1e-9)
     assert criterion.within_ == pytest.approx(within, rel=1e-9)
+
+
+def sequential_greedy(first, second, accepted):
+    """The reference: walk the pairs in order, take an accepted pair when both its ends are free."""
+    free = {}
+    taken = []
+    for i, (a, b) in enumerate(zip(first, second)):
+        if accepted[i] and free.get(a, True) and free.get(b, True):
+            free[a] = free[b] = False
+            taken.append(i)
+    return np.array(taken, dtype=np.int64)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lazy_greedy_matching_equals_the_sequential_walk_and_asks_each_pair_once(seed):
+    from keyplaces.vocab.merging import greedy_matching, lazy_greedy_matching
+
+    rng = np.random.default_rng(seed)
+    n_vertices = int(rng.integers(5, 300))
+    n_pairs = int(rng.integers(1, 6 * n_vertices))
+    first = rng.integers(0, n_vertices - 1, n_pairs)
+    second = first + rng.integers(1, n_vertices - first)  # first < second, ends shared by many pairs
+    accepted = rng.random(n_pairs) < [0.2, 0.5, 0.9, 0.97, 1.0, 0.0][seed]
+    np.testing.assert_array_equal(greedy_matching(first, second, n_vertices),
+                                  sequential_greedy(first, second, np.ones(n_pairs, bool)))
+    asked = []
+
+    def accepts(positions):
+        asked.extend(positions.tolist())
+        return accepted[positions]
+
+    taken = lazy_greedy_matching(first, second, n_vertices, accepts)
+    np.testing.assert_array_equal(taken, sequential_greedy(first, second, accepted))
+    assert len(asked) == len(set(asked))
+    assert set(taken.tolist()) <= set(asked)

@@ -36,8 +36,8 @@ number of words follows from the data: no parameter counts them.
 
 Order independence: candidates are taken in increasing Ward cost, ties by word index (words are
 indexed canonically, see `online.py`), in rounds: within a round a word merges at most once and
-every gain is evaluated on the state at the start of the round; a new round recomputes
-neighbourhoods and gains. It stops when a round accepts nothing. The global `FisherCriterion`
+every gain is evaluated on the state at the start of the round (and only for the pairs the walk
+reaches with both words free, `lazy_greedy_matching`); a new round recomputes neighbourhoods and gains. It stops when a round accepts nothing. The global `FisherCriterion`
 is kept exact for every accepted merge (its traces are the vocabulary's bookkeeping); the
 decisions are the local ones.
 
@@ -174,9 +174,11 @@ def local_scatter(
     rows = np.repeat(np.arange(n_pairs), members.shape[1])
     cols = members.ravel()
     valid = cols >= 0
-    membership = sp.csr_matrix((np.ones(int(valid.sum())), (rows[valid], cols[valid])), shape=(n_pairs, len(n)))
+    # Over the words listed only (an increasing renumbering keeps each row's sum in word order).
+    listed, column = np.unique(cols[valid], return_inverse=True)
+    membership = sp.csr_matrix((np.ones(len(column)), (rows[valid], column)), shape=(n_pairs, len(listed)))
     membership.data[:] = 1.0  # a word listed by both a and b counts once
-    n = n.astype(np.float64)
+    n, mean, m2_trace = n[listed].astype(np.float64), mean[listed], m2_trace[listed]
     n_total = membership @ n
     weighted_sum = membership @ (n[:, None] * mean)
     sq_norm = np.einsum("kd,kd->k", mean, mean)
@@ -187,6 +189,25 @@ def local_scatter(
         between=np.maximum(between, 0.0),
         within=membership @ m2_trace,
     )
+
+
+class LazyLocalQ:
+    """The local Q of candidate pairs (P, 2) with Ward costs (P,), before and after their merge, when asked.
+
+    before, after: (P,) float64, filled at the positions `accepts` was asked about.
+    """
+
+    def __init__(self, pairs: np.ndarray, costs: np.ndarray, nearest: np.ndarray, n: np.ndarray,
+                 mean: np.ndarray, m2_trace: np.ndarray):
+        self.pairs, self.costs = pairs, costs
+        self.nearest, self.n, self.mean, self.m2_trace = nearest, n, mean, m2_trace
+        self.before, self.after = np.zeros(len(pairs)), np.zeros(len(pairs))
+
+    def accepts(self, picked: np.ndarray) -> np.ndarray:
+        """(Q,) bool: the local Q grows if each pair at positions picked (Q,) merged."""
+        local = local_scatter(self.pairs[picked], self.nearest, self.n, self.mean, self.m2_trace)
+        self.before[picked], self.after[picked] = local.q(), local.q_after_merge(self.costs[picked])
+        return self.after[picked] - self.before[picked] > 0.0
 
 
 _PAIR_BLOCK = 4096  # pairs per block of (P, D) temporaries: a few MB, not P x D at once
@@ -301,25 +322,15 @@ def agglomerate(
         if len(missing):
             more = nearest_among(points, missing, n_neighbours, alive)
             nearest[missing, : more.shape[1]] = more
-        local = local_scatter(pairs[candidates], nearest, n, mean, m2_trace)
-        q_now, q_merged = local.q(), local.q_after_merge(costs)
-        gains = q_merged - q_now
-        accepted = np.flatnonzero(gains > 0.0)
-        order = accepted[np.lexsort((second[accepted], first[accepted], costs[accepted]))]
-        touched = np.zeros(len(n), dtype=bool)
-        chosen = []
-        for p in order:
-            a, b = first[p], second[p]
-            if touched[a] or touched[b]:
-                continue
-            touched[a] = touched[b] = True
-            chosen.append(p)
-        if not chosen:
+        order = np.lexsort((second, first, costs))
+        first, second, costs = first[order], second[order], costs[order]
+        local_q = LazyLocalQ(pairs[candidates[order]], costs, nearest, n, mean, m2_trace)
+        chosen = lazy_greedy_matching(first, second, len(n), local_q.accepts)
+        if not len(chosen):
             break
-        chosen = np.array(chosen, dtype=np.int64)
         for p in chosen:
             if on_merge is not None:
-                on_merge(int(first[p]), int(second[p]), float(q_now[p]), float(q_merged[p]))
+                on_merge(int(first[p]), int(second[p]), float(local_q.before[p]), float(local_q.after[p]))
             criterion.merge(float(costs[p]))
         a, b = first[chosen], second[chosen]
         n_ab = n[a] + n[b]
@@ -348,6 +359,52 @@ def agglomerate(
         parent = grand
     logger.debug("agglomerate: %d merges, %d -> %d words", total_merges, len(n), alive.sum())
     return ClusterStats(n, mean, m2), parent
+
+
+def greedy_matching(first: np.ndarray, second: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(M,) int64 ascending positions of the pairs the sequential greedy takes: in the order given,
+    a pair (first[i], second[i]) is taken when neither of its ends was taken by an earlier pair.
+
+    first, second: (P,) int64 in [0, n_vertices). Vectorised by rounds of locally dominant pairs: a
+    pair that comes first at both its ends among the pairs still open is taken by the sequential
+    greedy too (every earlier pair at its ends was closed by an earlier taken pair); taking them
+    closes the pairs at their ends, and the first open pair is always dominant.
+    """
+    open_at = np.arange(len(first))
+    taken = []
+    first_open = np.full(n_vertices, len(first), np.int64)
+    ends_taken = np.zeros(n_vertices, bool)
+    while len(open_at):
+        a, b = first[open_at], second[open_at]
+        np.minimum.at(first_open, a, open_at)
+        np.minimum.at(first_open, b, open_at)
+        dominant = (first_open[a] == open_at) & (first_open[b] == open_at)
+        first_open[a] = first_open[b] = len(first)
+        won = open_at[dominant]
+        taken.append(won)
+        ends_taken[first[won]] = ends_taken[second[won]] = True
+        open_at = open_at[~(ends_taken[a] | ends_taken[b])]
+    return np.sort(np.concatenate(taken)) if taken else np.zeros(0, np.int64)
+
+
+def lazy_greedy_matching(first: np.ndarray, second: np.ndarray, n_vertices: int,
+                         accepts: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """(M,) int64 ascending positions of the pairs the sequential greedy takes among the accepted ones.
+
+    The same as `greedy_matching` over the pairs where accepts(positions (Q,)) -> (Q,) bool is
+    True, asking accepts only about the pairs the greedy reaches with both ends free (about one in
+    ten in a merge round: most pairs lose an end to an earlier merge first). Pairs not asked yet
+    count as accepted; the pairs of that matching not asked yet are asked, all at once, and it is
+    redone until it holds none: then every pair it reached with free ends had been asked.
+    """
+    status = np.zeros(len(first), np.int8)  # 0: not asked, 1: accepted, -1: refused
+    while True:
+        open_pairs = np.flatnonzero(status >= 0)
+        taken = open_pairs[greedy_matching(first[open_pairs], second[open_pairs], n_vertices)]
+        unasked = taken[status[taken] == 0]
+        if not len(unasked):
+            return taken
+        status[unasked] = np.where(accepts(unasked), 1, -1)
 
 
 def _pairs_of(nearest_rows: np.ndarray, n_words: int) -> np.ndarray:
