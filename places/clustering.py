@@ -2,18 +2,20 @@
 
 `HDBSCAN(min_cluster_size, min_samples, algorithm=...).fit(X).labels_` costs 5-7 ms on a 500-document
 window, most of it outside the clustering proper: input and parameter validation, the joblib-wrapped
-neighbour search, and a dense minimum spanning tree whose Prim loop compacts its arrays at every step.
-`hdbscan_labels` runs the same algorithm on the same numbers - the same distances, the same minimum
-spanning tree edges in the same order (ties included) - and hands the tree to scikit-learn's own
-compiled single-linkage and cluster-extraction routines, so the labels are scikit-learn's, bit for bit
+neighbour search, a dense minimum spanning tree whose Prim loop compacts its arrays at every step, and
+membership probabilities nobody here reads. `hdbscan_labels` runs the same algorithm on the same
+numbers - the same distances, the same minimum spanning tree edges in the same order (ties included),
+the same condensed tree and cluster stabilities - so the labels are scikit-learn's, bit for bit
 (tests/test_places_clustering.py compares them on random and planted inputs):
 
 - below `BRUTE_FROM_DIMENSION` features, HDBSCAN's kd-tree path: core distances from a KDTree query,
   the spanning tree by scikit-learn's `mst_from_data_matrix`;
-- from it on, the brute path: Euclidean distances as `sklearn.metrics.pairwise.euclidean_distances`
-  computes them (one product with squared norms), mutual reachability, and the same Prim's algorithm
-  as scikit-learn's `mst_from_mutual_reachability` (first unvisited index wins a tie; each edge is
-  recorded from the node added last), written without the compaction.
+- from it on, the brute path: the mutual reachability of Euclidean distances as
+  `sklearn.metrics.pairwise.euclidean_distances` computes them (one product with squared norms), and
+  the same Prim's algorithm as scikit-learn's `mst_from_mutual_reachability` (first unvisited index
+  wins a tie; each edge is recorded from the node added last), written without the compaction;
+- then scikit-learn's single linkage and condensed tree, and the excess-of-mass cluster selection
+  of its `tree_to_labels` (default options) on that tree, without the probabilities.
 
 The routines used live in scikit-learn's private `sklearn.cluster._hdbscan` modules. Before their first
 use they are checked against the public estimator on a small fixed input (both paths); if they cannot
@@ -32,7 +34,7 @@ from sklearn.neighbors import KDTree
 
 try:
     from sklearn.cluster._hdbscan._linkage import MST_edge_dtype, make_single_linkage, mst_from_data_matrix
-    from sklearn.cluster._hdbscan._tree import tree_to_labels
+    from sklearn.cluster._hdbscan._tree import _condense_tree
     from sklearn.metrics import DistanceMetric
     _COMPILED = True
 except ImportError:  # a scikit-learn whose private layout moved: the public estimator still works
@@ -40,6 +42,7 @@ except ImportError:  # a scikit-learn whose private layout moved: the public est
 
 logger = logging.getLogger(__name__)
 
+NOISE = -1
 BRUTE_FROM_DIMENSION = 20  # the brute path pays from here (500 documents, one thread)
 _KD_LEAF_SIZE = 40         # HDBSCAN's default leaf_size
 
@@ -82,54 +85,112 @@ def _compiled_path_agrees() -> bool:
 
 
 def _compiled_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
-    brute = X.shape[1] >= BRUTE_FROM_DIMENSION
-    if brute:
-        edges = _prim_mst(_mutual_reachability(_euclidean_distances(X), min_samples))
+    if X.shape[1] >= BRUTE_FROM_DIMENSION:
+        edges = _prim_mst(_mutual_reachability(X, min_samples))
     else:
         core = KDTree(X, leaf_size=_KD_LEAF_SIZE).query(X, k=min_samples)[0][:, -1]
         edges = mst_from_data_matrix(X, np.ascontiguousarray(core), DistanceMetric.get_metric("euclidean"), 1.0)
     linkage = make_single_linkage(edges[np.argsort(edges["distance"])])
-    labels, _ = tree_to_labels(linkage, min_cluster_size, "eom", False, 0.0, None)
-    return labels.astype(np.int64)
+    return _excess_of_mass_labels(_condense_tree(linkage, min_cluster_size), X.shape[0])
 
 
-def _euclidean_distances(X: np.ndarray) -> np.ndarray:
-    """(n, n) float64 distances with euclidean_distances(X)'s arithmetic: -2 X X^T + |x|^2 + |y|^2,
-    clipped at 0, zero diagonal, square root."""
+def _mutual_reachability(X: np.ndarray, min_samples: int) -> np.ndarray:
+    """(n, n) float64 mutual reachability max(core_i, core_j, d_ij) of the rows of X, with d the
+    distances of euclidean_distances(X) (-2 X X^T + |x|^2 + |y|^2, clipped at 0, zero diagonal,
+    square root) and core_i the min_samples-th smallest of row i of d (itself included).
+
+    Computed on squared distances with one square root at the end: the square root is monotone, so
+    the k-th smallest of a row and the maximum of three commute with it, and the clip at 0 is the
+    maximum with the (non-negative) squared core distances: the same numbers as the three steps."""
     squared_norms = np.einsum("ij,ij->i", X, X)
-    distances = X @ X.T
-    distances *= -2
-    distances += squared_norms[:, np.newaxis]
-    distances += squared_norms[np.newaxis, :]
-    np.maximum(distances, 0, out=distances)
-    np.fill_diagonal(distances, 0)
-    return np.sqrt(distances, out=distances)
-
-
-def _mutual_reachability(distances: np.ndarray, min_samples: int) -> np.ndarray:
-    """max(core_i, core_j, d_ij) in place; core = distance to the min_samples-th nearest (self included)."""
-    core = np.partition(distances, min_samples - 1, axis=1)[:, min_samples - 1]
-    np.maximum(distances, core[:, np.newaxis], out=distances)
-    return np.maximum(distances, core[np.newaxis, :], out=distances)
+    squared = X @ X.T
+    squared *= -2
+    squared += squared_norms[:, np.newaxis]
+    squared += squared_norms[np.newaxis, :]
+    np.fill_diagonal(squared, 0)
+    squared_core = np.partition(squared, min_samples - 1, axis=1)[:, min_samples - 1]
+    np.maximum(squared_core, 0, out=squared_core)
+    np.maximum(squared, squared_core[:, np.newaxis], out=squared)
+    np.maximum(squared, squared_core[np.newaxis, :], out=squared)
+    return np.sqrt(squared, out=squared)
 
 
 def _prim_mst(reachability: np.ndarray) -> np.ndarray:
     """(n - 1,) MST_edge_dtype edges in the order and with the endpoints scikit-learn's
-    mst_from_mutual_reachability gives them."""
+    mst_from_mutual_reachability gives them: the nodes in the order Prim's algorithm adds them
+    from node 0 (the first index wins a tie), each edge from the node added before it.
+
+    `key` holds each unvisited node's least reachability from the tree and +inf for a node in the
+    tree (the maximum with `barrier`, -inf outside the tree): two plain ufuncs and an argmin a step."""
     n = reachability.shape[0]
-    sources, targets = np.empty(n - 1, dtype=np.int64), np.empty(n - 1, dtype=np.int64)
-    weights = np.empty(n - 1, dtype=np.float64)
-    best = np.full(n, np.inf)
-    unvisited = np.ones(n, dtype=bool)
-    unvisited[0] = False
+    key = np.full(n, np.inf)
+    barrier = np.full(n, -np.inf)
+    barrier[0] = np.inf
+    order, weights = [0], []
+    minimum, maximum, inf = np.minimum, np.maximum, np.inf
+    rows = list(reachability)
     current = 0
-    for i in range(n - 1):
-        np.minimum(best, reachability[current], out=best, where=unvisited)
-        new = int(best.argmin())
-        sources[i], targets[i], weights[i] = current, new, best[new]
-        best[new] = np.inf
-        unvisited[new] = False
-        current = new
+    for _ in range(n - 1):
+        minimum(key, rows[current], out=key)
+        maximum(key, barrier, out=key)
+        current = key.argmin()
+        weights.append(key[current])
+        barrier[current] = inf
+        order.append(current)
     edges = np.empty(n - 1, dtype=MST_edge_dtype)
-    edges["current_node"], edges["next_node"], edges["distance"] = sources, targets, weights
+    edges["current_node"], edges["next_node"], edges["distance"] = order[:-1], order[1:], weights
     return edges
+
+
+def _excess_of_mass_labels(condensed: np.ndarray, n: int) -> np.ndarray:
+    """(n,) int64 labels of scikit-learn's tree_to_labels(..., "eom", allow_single_cluster=False,
+    cluster_selection_epsilon=0, max_cluster_size=None) from its condensed tree, without the
+    membership probabilities it also computes.
+
+    Cluster ids in the condensed tree grow from the root (id n) downwards, so a child's id is above
+    its parent's. Stability of a cluster: the sum over its rows, in row order, of (lambda - its
+    birth lambda) x size. From the highest id down, a cluster whose children's summed stability
+    beats its own passes that sum up and is not kept; otherwise it is kept and every cluster
+    below it is not. The kept clusters are numbered in id order; a point takes the number of the
+    kept cluster it fell out of or below, else -1."""
+    parents, children = condensed["parent"], condensed["child"]
+    root = int(parents.min())
+    n_clusters = int(parents.max()) - root + 1
+    births = np.full(max(int(children.max()), root) + 1, np.nan)
+    births[children] = condensed["value"]
+    births[root] = 0.0
+    stability = np.bincount(parents - root, weights=(condensed["value"] - births[parents]) * condensed["cluster_size"],
+                            minlength=n_clusters).tolist()
+    is_cluster = condensed["cluster_size"] > 1
+    cluster_parents = (parents[is_cluster] - root).tolist()
+    cluster_children = (children[is_cluster] - root).tolist()
+    sub_clusters = [[] for _ in range(n_clusters)]
+    for parent, child in zip(cluster_parents, cluster_children):
+        sub_clusters[parent].append(child)
+    kept = [False] * n_clusters
+    for node in range(n_clusters - 1, 0, -1):
+        below = 0.0
+        for child in sub_clusters[node]:
+            below += stability[child]
+        if below > stability[node]:
+            stability[node] = below
+        else:
+            kept[node] = True
+    # ids grow downwards, so a parent's number is known before its children's: a kept cluster under
+    # a selected one is not selected, and the selected are numbered in id order
+    parent_of = [0] * n_clusters
+    for parent, child in zip(cluster_parents, cluster_children):
+        parent_of[child] = parent
+    label_of = [NOISE] * n_clusters
+    next_label = 0
+    for node in range(1, n_clusters):
+        inherited = label_of[parent_of[node]]
+        if inherited != NOISE:
+            label_of[node] = inherited
+        elif kept[node]:
+            label_of[node] = next_label
+            next_label += 1
+    points = children < root
+    labels = np.full(n, NOISE, dtype=np.int64)
+    labels[children[points]] = np.asarray(label_of, dtype=np.int64)[parents[points] - root]
+    return labels

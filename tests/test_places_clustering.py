@@ -101,9 +101,9 @@ def test_a_scikit_learn_whose_internals_changed_falls_back_to_its_estimator(monk
     from keyplaces.places import clustering
 
     def moved(*args, **kwargs):
-        raise TypeError("tree_to_labels() takes 5 positional arguments")
+        raise TypeError("_condense_tree() takes 3 positional arguments")
 
-    monkeypatch.setattr(clustering, "tree_to_labels", moved)
+    monkeypatch.setattr(clustering, "_condense_tree", moved)
     clustering._compiled_path_agrees.cache_clear()
     try:
         assert not clustering._compiled_path_agrees()
@@ -112,3 +112,38 @@ def test_a_scikit_learn_whose_internals_changed_falls_back_to_its_estimator(monk
         np.testing.assert_array_equal(clustering.hdbscan_labels(p, 10, 5), expected)
     finally:
         clustering._compiled_path_agrees.cache_clear()
+
+
+def _tied_windows():
+    """Planted windows and Dirichlet mixtures with duplicated rows and coarse rounding: zero and tied
+    distances, tied core distances, so Prim's tie rule and the condensed tree's lambda = inf show."""
+    yield from (p for _, p in _planted_windows(0))
+    rng = np.random.default_rng(11)
+    for n, k in ((400, 50), (300, 25), (200, 10)):
+        centres = rng.dirichlet(np.full(k, 0.3), size=8)
+        p = np.vstack([rng.dirichlet(centres[c] * 150) for c in np.sort(rng.integers(0, 8, n))])
+        p[rng.integers(0, n, n // 4)] = p[rng.integers(0, n, n // 4)]
+        yield p
+        yield np.round(p, 1)
+
+
+def test_each_stage_is_scikit_learns_bit_for_bit_on_tied_windows():
+    from sklearn.cluster._hdbscan._linkage import make_single_linkage, mst_from_mutual_reachability
+    from sklearn.cluster._hdbscan._reachability import mutual_reachability_graph
+    from sklearn.cluster._hdbscan._tree import _condense_tree, tree_to_labels
+    from sklearn.metrics import euclidean_distances
+    from keyplaces.places import clustering
+
+    for p in _tied_windows():
+        for min_samples in (1, 5):
+            reachability = clustering._mutual_reachability(p, min_samples)
+            expected = mutual_reachability_graph(euclidean_distances(p), min_samples=min_samples)
+            np.testing.assert_array_equal(reachability, expected)
+            edges, expected_edges = clustering._prim_mst(reachability), mst_from_mutual_reachability(expected)
+            for field in expected_edges.dtype.names:
+                np.testing.assert_array_equal(edges[field], expected_edges[field])
+            linkage = make_single_linkage(edges[np.argsort(edges["distance"])])
+            for min_cluster_size in (2, 5, 10, 30):
+                np.testing.assert_array_equal(
+                    clustering._excess_of_mass_labels(_condense_tree(linkage, min_cluster_size), len(p)),
+                    tree_to_labels(linkage, min_cluster_size, "eom", False, 0.0, None)[0])
