@@ -391,3 +391,32 @@ def test_update_helpers_equal_their_reference_forms():
         for a, b in zip((reference.n, reference.mean, reference.m2), (grown.n, grown.mean, grown.m2)):
             np.testing.assert_array_equal(a, b)
         assert store.nbytes() == reference.nbytes()  # the rows in use, not the reserved capacity
+
+
+def test_leaf_store_moves_rows_in_small_steps_like_a_fresh_copy(monkeypatch):
+    from keyplaces.vocab.clusters import ClusterStats, GrowingStats
+
+    monkeypatch.setattr(GrowingStats, "MOVE_ROWS", 3)  # runs of kept rows longer than a step
+    rng = np.random.default_rng(6)
+    store = GrowingStats(ClusterStats.empty(4))
+    reference = ClusterStats.empty(4)
+    for step in range(12):
+        keep = rng.random(len(reference)) > [0.02, 0.3][step % 2]
+        batch = ClusterStats(rng.integers(1, 9, 40), rng.normal(size=(40, 4)), rng.random((40, 4)))
+        reference, grown = reference.take_concat(keep, batch), store.keep_and_append(keep, batch)
+        for a, b in zip((reference.n, reference.mean, reference.m2), (grown.n, grown.mean, grown.m2)):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_cluster_stats_from_groups_equal_each_group_summed_alone():
+    from keyplaces.vocab.clusters import ClusterStats
+
+    rng = np.random.default_rng(7)
+    groups = [rng.normal(0, 30, (length, 6)).astype(np.float32) for length in rng.integers(1, 30, 200)]
+    stats = ClusterStats.from_groups(groups)
+    for group, n, mean, m2 in zip(groups, stats.n, stats.mean, stats.m2):
+        assert n == len(group)
+        np.testing.assert_array_equal(mean, group.mean(axis=0, dtype=np.float64))
+        np.testing.assert_array_equal(m2, ((group - mean) ** 2).sum(axis=0))
+    with pytest.raises(ValueError, match="group 1 has no vectors"):
+        ClusterStats.from_groups([groups[0], np.zeros((0, 6), np.float32)])
