@@ -37,12 +37,15 @@ _SHARE_STEPS = 256.0
 MATCH_REFERENCES = ("word", "leaf")
 
 
-def projected_scatter(projection: Projection, tracks: list[np.ndarray]) -> np.ndarray:
-    """(T, d) float64: per-axis scatter sum((z_i - mean z)**2) of each track's projected descriptors."""
-    if not tracks:
+def projected_scatter(projection: Projection, observations: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """(T, d) float64: per-axis scatter sum((z_i - mean z)**2) of each track's projected descriptors.
+
+    observations: (M, D) float32, the T tracks' descriptor vectors one track after the other;
+    lengths: (T,) int64 their numbers of descriptors (all >= 1, summing to M).
+    """
+    if not len(lengths):
         return np.zeros((0, projection.dims))
-    lengths = np.array([len(t) for t in tracks])
-    z = projection(np.concatenate(tracks)).astype(np.float64)
+    z = projection(observations).astype(np.float64)
     starts = np.cumsum(lengths) - lengths
     mean = np.add.reduceat(z, starts, axis=0) / lengths[:, None]
     return np.add.reduceat((z - np.repeat(mean, lengths, axis=0)) ** 2, starts, axis=0)
@@ -222,13 +225,17 @@ class OnlineVocabulary:
             return None
         if self.version_ == 0 and len(self.pending_) < 2:
             return None
-        gathered = [descriptor_vectors(p, self.descriptor_kind) for p in self.pending_]
-        observations = np.concatenate(gathered) if gathered else np.zeros((0, self.dim), np.float32)
+        # One conversion of all gathered descriptors (checked as they were gathered), split into tracks.
+        lengths = np.array([len(p) for p in self.pending_], dtype=np.int64)
+        observations = np.zeros((0, self.dim), np.float32)
+        if self.pending_:
+            observations = descriptor_vectors(np.concatenate(self.pending_), self.descriptor_kind)
+        gathered = np.split(observations, np.cumsum(lengths)[:-1]) if self.pending_ else []
         old_index, old_hits = self.index_, self.word_hits_
         new = ClusterStats.from_groups(gathered) if gathered else ClusterStats.empty(self.dim)
         if self.projection_ is None:
             self.projection_ = Projection.fit(new.mean, self.projection_dims, self.max_pca_samples, self.seed)
-        new_projected_m2 = projected_scatter(self.projection_, gathered)
+        new_projected_m2 = projected_scatter(self.projection_, observations, lengths)
         self.pending_ = []
         canonical = canonical_order(new.mean, new.n)
         new, new_projected_m2 = new.take(canonical), new_projected_m2[canonical]
