@@ -114,14 +114,19 @@ def nearest_among(points: np.ndarray, rows: np.ndarray, n_neighbours: int, alive
 
 
 _SAMPLED_COLUMNS = 1024
+_GROUPS_PER_NEIGHBOUR = 4
+_MIN_GROUP_WIDTH = 16
 
 
 def smallest_per_row(values: np.ndarray, k: int) -> np.ndarray:
     """(R, k) int64 columns of the k smallest values of each row of values (R, C), by value then column.
 
-    Rows must have at least k finite values. For wide rows, the k-th smallest of a sample of about
-    1,024 evenly spaced columns bounds the row's k-th smallest from above, so only the values under
-    that bound (about k C / 1024 per row) are sorted, instead of partitioning all C of them.
+    Rows must have at least k finite values. For wide rows (C >= 2,048), the columns are cut into
+    up to 4 k groups: the k-th smallest of a row's group minima (k values of the row) bounds its
+    k-th smallest from above, so only the values under that bound (about 1.3 k per row) are
+    sorted, instead of partitioning all C of them. One pass of minima over contiguous groups
+    costs less than partitioning a sample of 1,024 columns for the bound (the bound used before).
+    Narrow rows are partitioned whole; there a tie at the k-th smallest value may go to either column.
     """
     n_rows, n_cols = values.shape
     stride = n_cols // _SAMPLED_COLUMNS
@@ -129,13 +134,19 @@ def smallest_per_row(values: np.ndarray, k: int) -> np.ndarray:
         part = np.argpartition(values, k - 1, axis=1)[:, :k]
         order = np.lexsort((part, np.take_along_axis(values, part, axis=1)), axis=1)
         return np.take_along_axis(part, order, axis=1)
-    bound = np.partition(values[:, ::stride], k - 1, axis=1)[:, k - 1]
+    n_groups = min(_GROUPS_PER_NEIGHBOUR * k, max(k, n_cols // _MIN_GROUP_WIDTH))
+    width = n_cols // n_groups
+    grouped = n_groups * width
+    minima = values[:, :grouped].reshape(n_rows, n_groups, width).min(axis=2)
+    if grouped < n_cols:  # the columns left over are one more group
+        minima = np.concatenate([minima, values[:, grouped:].min(axis=1, keepdims=True)], axis=1)
+    bound = np.partition(minima, k - 1, axis=1)[:, k - 1]
     flat = np.flatnonzero(values <= bound[:, None])  # by row, then column
     row_of, col_of = np.divmod(flat, n_cols)
     # By row, then value, then column: one stable sort of (row, value) keys, as np.lexsort((col, value, row)).
     order = np.argsort((row_of << 32) | ordered_bits(values.ravel()[flat]), kind="stable")
     col_of = col_of[order]
-    count = np.bincount(row_of, minlength=n_rows)  # at least k in every row: the sample's k smallest
+    count = np.bincount(row_of, minlength=n_rows)  # at least k in every row: its k smallest group minima
     return col_of[(np.cumsum(count) - count)[:, None] + np.arange(k)]
 
 
