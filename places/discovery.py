@@ -65,24 +65,33 @@ class WindowSnapshot:
     selected_ids: list[int]
 
 
-def _runs(labels: np.ndarray) -> list[tuple[int, int, int]]:
-    """(start, stop, label) of each maximal run of equal labels."""
-    if labels.size == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(labels)) + 1
-    starts = np.concatenate([[0], breaks])
-    stops = np.concatenate([breaks, [labels.size]])
-    return [(int(a), int(b), int(labels[a])) for a, b in zip(starts, stops)]
+def _runs(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(run_starts, run_labels): the first position and the label of each maximal run of equal labels."""
+    starts = np.flatnonzero(np.concatenate([[labels.size > 0], labels[1:] != labels[:-1]]))
+    return starts, labels[starts]
 
 
 def _join_short_noise(labels: np.ndarray, max_gap: int) -> np.ndarray:
-    labels = labels.copy()
-    runs = _runs(labels)
-    for i in range(1, len(runs) - 1):
-        start, stop, label = runs[i]
-        if label == NOISE and stop - start <= max_gap and runs[i - 1][2] == runs[i + 1][2] != NOISE:
-            labels[start:stop] = runs[i - 1][2]
-    return labels
+    """labels with each noise run of at most max_gap frames between two runs of one same label
+    given that label (the runs as they were before any joining)."""
+    starts, run_labels = _runs(labels)
+    lengths = np.diff(np.append(starts, labels.size))
+    inner = np.arange(1, run_labels.size - 1)
+    before, after = run_labels[inner - 1], run_labels[inner + 1]
+    joined = inner[(run_labels[inner] == NOISE) & (lengths[inner] <= max_gap) & (before == after) & (before != NOISE)]
+    if joined.size == 0:
+        return labels
+    run_labels = run_labels.copy()
+    run_labels[joined] = run_labels[joined - 1]
+    return np.repeat(run_labels, lengths)
+
+
+def _class_bounds(classes: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) window positions of each class of contiguous_classes' output, in class order."""
+    starts, run_labels = _runs(classes)
+    stops = np.append(starts[1:], classes.size)
+    keep = run_labels != NOISE
+    return list(zip(starts[keep].tolist(), stops[keep].tolist()))
 
 
 def contiguous_classes(cluster_labels: np.ndarray, max_noise_gap: int, min_class_frames: int
@@ -90,33 +99,30 @@ def contiguous_classes(cluster_labels: np.ndarray, max_noise_gap: int, min_class
     """(n,) int64 class of each frame in temporal order (0, 1, ... by first frame; -1 = noise)
     from (n,) DBSCAN labels, by the three steps of the module docstring."""
     labels = _join_short_noise(np.asarray(cluster_labels, dtype=np.int64), max_noise_gap)
-    for start, stop, label in _runs(labels):
-        if label != NOISE and stop - start < min_class_frames:
-            labels[start:stop] = NOISE
-    labels = _join_short_noise(labels, max_noise_gap)
-    classes = np.full(labels.size, NOISE, dtype=np.int64)
-    next_class = 0
-    for start, stop, label in _runs(labels):
-        if label != NOISE:
-            classes[start:stop] = next_class
-            next_class += 1
-    return classes
+    starts, run_labels = _runs(labels)
+    lengths = np.diff(np.append(starts, labels.size))
+    short = (run_labels != NOISE) & (lengths < min_class_frames)
+    if short.any():
+        labels = _join_short_noise(np.repeat(np.where(short, NOISE, run_labels), lengths), max_noise_gap)
+        starts, run_labels = _runs(labels)
+        lengths = np.diff(np.append(starts, labels.size))
+    is_class = run_labels != NOISE
+    return np.repeat(np.where(is_class, np.cumsum(is_class) - 1, NOISE), lengths)
 
 
-def _summed_rows(counts, groups: list[np.ndarray]) -> list:
-    """For each array of row positions, the (1, n_words) CSR float64 sum of those rows of counts
-    (None without counts). A class's rows are consecutive, so with CSR counts its sum is a bincount
-    over one slice of the stored entries, adding each word's counts in row order as
-    counts[rows].sum(axis=0) does."""
+def _summed_rows(counts, ranges: list[tuple[int, int]]) -> list:
+    """For each (start, stop) range of row positions, the (1, n_words) CSR float64 sum of those rows
+    of counts (None without counts). With CSR counts the sum is a bincount over one slice of the
+    stored entries, adding each word's counts in row order as counts[rows].sum(axis=0) does."""
     if counts is None:
-        return [None] * len(groups)
+        return [None] * len(ranges)
     sums = []
-    for rows in groups:
-        if sp.issparse(counts) and counts.format == "csr" and rows[-1] - rows[0] + 1 == rows.size:
-            a, b = counts.indptr[rows[0]], counts.indptr[rows[-1] + 1]
+    for start, stop in ranges:
+        if sp.issparse(counts) and counts.format == "csr":
+            a, b = counts.indptr[start], counts.indptr[stop]
             dense = np.bincount(counts.indices[a:b], weights=counts.data[a:b], minlength=counts.shape[1])
         else:
-            dense = counts[rows].sum(axis=0)
+            dense = counts[np.arange(start, stop)].sum(axis=0)
         dense = np.asarray(dense, dtype=np.float64).ravel()
         words = np.flatnonzero(dense).astype(np.int32)
         sums.append(sp.csr_matrix((dense[words], words, np.array([0, words.size], dtype=np.int32)),
@@ -163,11 +169,11 @@ class PlaceDiscovery:
         """Cluster one window and return the key-places it newly selects.
 
         p_z_d: (n_window, K) float64 topic mixtures, oldest document first. doc_ids: (n_window,)
-        frame ids. window_start: stream index of the window's first document. counts: optional
+        distinct frame ids. window_start: stream index of the window's first document. counts: optional
         (n_window, n_words) sparse counts of the same documents, summed into each key-place's
         bag of words.
         """
-        p_z_d = np.asarray(p_z_d, dtype=np.float64)
+        p_z_d = np.ascontiguousarray(p_z_d, dtype=np.float64)
         doc_ids = np.asarray(doc_ids, dtype=np.int64).ravel()
         if p_z_d.ndim != 2 or p_z_d.shape[0] != doc_ids.size:
             raise TopicInputError(f"PlaceDiscovery.update: p_z_d has shape {p_z_d.shape} for "
@@ -175,6 +181,11 @@ class PlaceDiscovery:
         if counts is not None and counts.shape[0] != doc_ids.size:
             raise TopicInputError(f"PlaceDiscovery.update: counts has {counts.shape[0]} rows for "
                                   f"{doc_ids.size} documents")
+        if doc_ids.size > 1 and not (doc_ids[1:] > doc_ids[:-1]).all():
+            frames, times = np.unique(doc_ids, return_counts=True)
+            if (times > 1).any():
+                raise TopicInputError(f"PlaceDiscovery.update: doc_ids hold frame {int(frames[times > 1][0])} "
+                                      f"{int(times.max())} times; expected each frame once per window")
         window_index = self.n_windows_
         self.n_windows_ += 1
         self._remember(doc_ids)
@@ -276,50 +287,64 @@ class PlaceDiscovery:
     # ------------------------------------------------------------------ internals
 
     def _remember(self, doc_ids: np.ndarray) -> None:
-        last = self._seen[-1] if self._seen else None
-        for frame in doc_ids:
-            if last is None or frame > last:
-                self._seen.append(int(frame))
-                last = int(frame)
+        """Append to _seen each frame later than every frame before it (in _seen or this window)."""
+        if doc_ids.size == 0:
+            return
+        latest = np.maximum.accumulate(doc_ids)  # the latest frame up to each position
+        if self._seen:
+            np.maximum(latest, self._seen[-1], out=latest)
+            later = doc_ids > np.concatenate([[self._seen[-1]], latest[:-1]])
+        else:
+            later = np.concatenate([[True], doc_ids[1:] > latest[:-1]])
+        self._seen.extend(doc_ids[later].tolist())
 
     def _select(self, classes, p_z_d, doc_ids, counts, window_index, in_region) -> list[KeyPlace]:
         chosen = []
-        for class_id in range(classes.max(initial=NOISE) + 1):
-            positions = np.flatnonzero(classes == class_id)
-            if not in_region(int(positions[0])):
+        taken = self._selected_members
+        for start, stop in _class_bounds(classes):
+            if not in_region(start):
                 continue
-            members = doc_ids[positions]
-            representative = int(members[len(members) // 2])
-            if int(members[0]) in self._selected_members or representative in self._selected_members:
+            representative = int(doc_ids[start + (stop - start) // 2])
+            if int(doc_ids[start]) in taken or representative in taken:
                 continue
-            chosen.append((positions, members, representative))
-        bags = _summed_rows(counts, [positions for positions, _, _ in chosen])
+            chosen.append((start, stop, representative))
+        bags = _summed_rows(counts, [(start, stop) for start, stop, _ in chosen])
         selected = []
-        for (positions, members, representative), bag in zip(chosen, bags):
+        for (start, stop, representative), bag in zip(chosen, bags):
+            members = doc_ids[start:stop].copy()
             key_place = KeyPlace(
                 id=len(self.key_places_), member_ids=members, representative_id=representative,
-                topic_signature=p_z_d[positions].mean(axis=0), bag_of_words=bag,
+                topic_signature=p_z_d[start:stop].mean(axis=0), bag_of_words=bag,
                 window_index=window_index, kind="exemplar" if self.mode == "temporal" else "place")
             self.key_places_.append(key_place)
             member_list = members.tolist()
-            self._selected_members.update(member_list)
+            taken.update(member_list)
             for m in member_list:
                 self._selected_label.setdefault(m, key_place.id)
             selected.append(key_place)
         return selected
 
     def _carry_labels(self, classes: np.ndarray, doc_ids: np.ndarray) -> None:
-        """A class that holds frames of a key-place passes that key-place to its unlabelled frames."""
-        for class_id in range(classes.max(initial=NOISE) + 1):
-            members = doc_ids[classes == class_id].tolist()
-            labels = [self._label_of(m) for m in members]
-            known = [k for k in labels if k != NOISE]
-            if not known:
-                continue
-            owner = int(np.bincount(known).argmax())
-            for m, label in zip(members, labels):
-                if label == NOISE:
-                    self._carried_label[m] = owner
+        """A class that holds frames of a key-place passes that key-place to its unlabelled frames: the
+        key-place most of its labelled frames have (the lowest id on a tie)."""
+        in_class = classes != NOISE
+        member_ids, member_classes = doc_ids[in_class], classes[in_class]
+        selected_get, carried_get = self._selected_label.get, self._carried_label.get
+        labels = np.array([selected_get(m, carried_get(m, NOISE)) for m in member_ids.tolist()], dtype=np.int64)
+        known = labels != NOISE
+        if not known.any():
+            return
+        # (class, key-place) pairs counted; per class the highest count, then the lowest key-place id
+        n_labels = int(labels.max()) + 1
+        pairs, pair_counts = np.unique(member_classes[known] * n_labels + labels[known], return_counts=True)
+        pair_classes = pairs // n_labels
+        order = np.lexsort((-pair_counts, pair_classes))
+        owned, first = np.unique(pair_classes[order], return_index=True)
+        owner_of_class = np.full(int(member_classes.max()) + 1, NOISE, dtype=np.int64)
+        owner_of_class[owned] = pairs[order[first]] % n_labels
+        owners = owner_of_class[member_classes]
+        carried = ~known & (owners != NOISE)
+        self._carried_label.update(zip(member_ids[carried].tolist(), owners[carried].tolist()))
 
     def _label_of(self, frame: int) -> int:
         return self._selected_label.get(frame, self._carried_label.get(frame, NOISE))

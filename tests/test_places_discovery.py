@@ -114,6 +114,22 @@ def test_malformed_input_is_named():
         PlaceDiscovery().update(np.ones((4, 3)), [0, 1, 2], 0)
     with pytest.raises(TopicInputError, match="counts has"):
         PlaceDiscovery().update(np.ones((3, 3)) / 3, [0, 1, 2], 0, counts=sp.csr_matrix((2, 5)))
+    with pytest.raises(TopicInputError, match="frame 7 2 times"):
+        PlaceDiscovery().update(np.ones((3, 3)) / 3, [7, 9, 7], 0)
+    PlaceDiscovery().update(np.ones((3, 3)) / 3, [9, 7, 8], 0)  # distinct but unordered: accepted
+
+
+def test_a_class_passes_its_most_common_key_place_to_its_unlabelled_frames():
+    discovery = PlaceDiscovery()
+    # frames 10-17 in class 0, 20-23 in class 1, 30-31 noise; frame 11 carried, the others selected
+    discovery._selected_label = {10: 4, 12: 2, 13: 2, 14: 4, 20: 5, 31: 6}
+    discovery._carried_label = {11: 7}
+    ids = np.array([10, 11, 12, 13, 14, 15, 16, 17, 20, 21, 22, 23, 30, 31])
+    classes = np.array([0] * 8 + [1] * 4 + [-1] * 2)
+    discovery._carry_labels(classes, ids)
+    # class 0: key-places 4 and 2 twice each (the lowest id wins the tie), 7 once; class 1: 5
+    assert list(discovery._carried_label.items()) == [(11, 7), (15, 2), (16, 2), (17, 2), (21, 5), (22, 5), (23, 5)]
+    assert discovery.frame_labels([11, 15, 30, 31]).tolist() == [7, 2, -1, 6]
 
 
 def test_config_builds_discovery_with_the_fold_in_as_region_width():
