@@ -135,11 +135,7 @@ def smallest_per_row(values: np.ndarray, k: int) -> np.ndarray:
         order = np.lexsort((part, np.take_along_axis(values, part, axis=1)), axis=1)
         return np.take_along_axis(part, order, axis=1)
     n_groups = min(_GROUPS_PER_NEIGHBOUR * k, max(k, n_cols // _MIN_GROUP_WIDTH))
-    width = n_cols // n_groups
-    grouped = n_groups * width
-    minima = values[:, :grouped].reshape(n_rows, n_groups, width).min(axis=2)
-    if grouped < n_cols:  # the columns left over are one more group
-        minima = np.concatenate([minima, values[:, grouped:].min(axis=1, keepdims=True)], axis=1)
+    minima = np.minimum.reduceat(values, np.arange(n_groups) * (n_cols // n_groups), axis=1)  # the last takes the rest
     bound = np.partition(minima, k - 1, axis=1)[:, k - 1]
     flat = np.flatnonzero(values <= bound[:, None])  # by row, then column
     row_of, col_of = np.divmod(flat, n_cols)
