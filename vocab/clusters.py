@@ -114,8 +114,8 @@ class GrowingStats:
         if n_kept < self.size:
             # Each run of kept rows moves down by the rows dropped before it, through a small buffer: a
             # boolean gather (or an overlapping slice assignment) copies every row after the first dropped
-            # one through fresh pages (the synthetic world's update at frame 194 dropped row 9 of 13,709:
-            # 98 ms that way, 5 ms this way).
+            # one through fresh pages (the synthetic world's update at frame 194 drops row 9 of 13,709: the
+            # rows of 256 float64 moved in 17-140 ms that way on a loaded machine, 10 ms this way).
             dropped = np.flatnonzero(~np.asarray(keep, dtype=bool))
             run_ends = np.r_[dropped[1:], self.size]
             for a in self._arrays:

@@ -36,10 +36,10 @@ number of words follows from the data: no parameter counts them.
 
 Order independence: candidates are taken in increasing Ward cost, ties by word index (words are
 indexed canonically, see `online.py`), in rounds: within a round a word merges at most once and
-every gain is evaluated on the state at the start of the round (and only for the pairs the walk
-reaches with both words free, `lazy_greedy_matching`); a new round recomputes neighbourhoods and gains. It stops when a round accepts nothing. The global `FisherCriterion`
-is kept exact for every accepted merge (its traces are the vocabulary's bookkeeping); the
-decisions are the local ones.
+every gain is evaluated on the state at the start of the round (only for the pairs the walk
+reaches with both words free, `lazy_greedy_matching`); a new round recomputes neighbourhoods and
+gains. It stops when a round accepts nothing. The global `FisherCriterion` is kept exact for every
+accepted merge (its traces are the vocabulary's bookkeeping); the decisions are the local ones.
 
 Locality: a merge decision depends only on the pair's neighbourhood. After an update has added
 leaves, only the pairs of the new words (and of the words merged in the previous round, with
