@@ -86,7 +86,7 @@ def _compiled_path_agrees() -> bool:
 
 def _compiled_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
     if X.shape[1] >= BRUTE_FROM_DIMENSION:
-        edges = _prim_mst(_mutual_reachability(X, min_samples))
+        edges = _prim_mst(*_reachability_rows(X, min_samples))
     else:
         core = KDTree(X, leaf_size=_KD_LEAF_SIZE).query(X, k=min_samples)[0][:, -1]
         edges = mst_from_data_matrix(X, np.ascontiguousarray(core), DistanceMetric.get_metric("euclidean"), 1.0)
@@ -94,14 +94,15 @@ def _compiled_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> 
     return _excess_of_mass_labels(_condense_tree(linkage, min_cluster_size), X.shape[0])
 
 
-def _mutual_reachability(X: np.ndarray, min_samples: int) -> np.ndarray:
-    """(n, n) float64 mutual reachability max(core_i, core_j, d_ij) of the rows of X, with d the
-    distances of euclidean_distances(X) (-2 X X^T + |x|^2 + |y|^2, clipped at 0, zero diagonal,
-    square root) and core_i the min_samples-th smallest of row i of d (itself included).
+def _reachability_rows(X: np.ndarray, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, n) float64 max(core_i, d_ij) and (n,) float64 core_i, where d are the distances of
+    euclidean_distances(X) (-2 X X^T + |x|^2 + |y|^2, clipped at 0, zero diagonal, square root) and
+    core_i the min_samples-th smallest of row i of d (itself included): scikit-learn's mutual
+    reachability max(core_i, core_j, d_ij) is the maximum of the first with core_j.
 
     Computed on squared distances with one square root at the end: the square root is monotone, so
-    the k-th smallest of a row and the maximum of three commute with it, and the clip at 0 is the
-    maximum with the (non-negative) squared core distances: the same numbers as the three steps."""
+    the k-th smallest of a row and the maximum commute with it, and the clip at 0 is the maximum with
+    the (non-negative) squared core distance: the same numbers as the three steps."""
     squared_norms = np.einsum("ij,ij->i", X, X)
     squared = X @ X.T
     squared *= -2
@@ -111,31 +112,38 @@ def _mutual_reachability(X: np.ndarray, min_samples: int) -> np.ndarray:
     squared_core = np.partition(squared, min_samples - 1, axis=1)[:, min_samples - 1]
     np.maximum(squared_core, 0, out=squared_core)
     np.maximum(squared, squared_core[:, np.newaxis], out=squared)
-    np.maximum(squared, squared_core[np.newaxis, :], out=squared)
-    return np.sqrt(squared, out=squared)
+    return np.sqrt(squared, out=squared), np.sqrt(squared_core)
 
 
-def _prim_mst(reachability: np.ndarray) -> np.ndarray:
-    """(n - 1,) MST_edge_dtype edges in the order and with the endpoints scikit-learn's
-    mst_from_mutual_reachability gives them: the nodes in the order Prim's algorithm adds them
-    from node 0 (the first index wins a tie), each edge from the node added before it.
+def _mutual_reachability(X: np.ndarray, min_samples: int) -> np.ndarray:
+    """(n, n) float64 scikit-learn's mutual reachability of X's Euclidean distances (for tests)."""
+    rows, core = _reachability_rows(X, min_samples)
+    return np.maximum(rows, core[np.newaxis, :], out=rows)
 
-    `key` holds each unvisited node's least reachability from the tree and +inf for a node in the
-    tree (the maximum with `barrier`, -inf outside the tree): two plain ufuncs and an argmin a step."""
-    n = reachability.shape[0]
+
+def _prim_mst(rows: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """(n - 1,) MST_edge_dtype edges of the mutual reachability max(rows[i, j], core[j]) in the order
+    and with the endpoints scikit-learn's mst_from_mutual_reachability gives them: the nodes in the
+    order Prim's algorithm adds them from node 0 (the first index wins a tie), each edge from the
+    node added before it.
+
+    `key` holds each node's least reachability from the tree, +inf once it is in the tree: the
+    minimum with the added node's row, then the maximum with `floor` (core[j], +inf in the tree) -
+    max(min(key, row), c) = min(key, max(row, c)) as key >= c already - two plain ufuncs a step."""
+    n = rows.shape[0]
     key = np.full(n, np.inf)
-    barrier = np.full(n, -np.inf)
-    barrier[0] = np.inf
+    floor = core.copy()
+    floor[0] = np.inf
     order, weights = [0], []
     minimum, maximum, inf = np.minimum, np.maximum, np.inf
-    rows = list(reachability)
+    row_of = list(rows)
     current = 0
     for _ in range(n - 1):
-        minimum(key, rows[current], out=key)
-        maximum(key, barrier, out=key)
+        minimum(key, row_of[current], out=key)
+        maximum(key, floor, out=key)
         current = key.argmin()
         weights.append(key[current])
-        barrier[current] = inf
+        floor[current] = inf
         order.append(current)
     edges = np.empty(n - 1, dtype=MST_edge_dtype)
     edges["current_node"], edges["next_node"], edges["distance"] = order[:-1], order[1:], weights

@@ -139,7 +139,8 @@ def test_each_stage_is_scikit_learns_bit_for_bit_on_tied_windows():
             reachability = clustering._mutual_reachability(p, min_samples)
             expected = mutual_reachability_graph(euclidean_distances(p), min_samples=min_samples)
             np.testing.assert_array_equal(reachability, expected)
-            edges, expected_edges = clustering._prim_mst(reachability), mst_from_mutual_reachability(expected)
+            edges = clustering._prim_mst(*clustering._reachability_rows(p, min_samples))
+            expected_edges = mst_from_mutual_reachability(expected)
             for field in expected_edges.dtype.names:
                 np.testing.assert_array_equal(edges[field], expected_edges[field])
             linkage = make_single_linkage(edges[np.argsort(edges["distance"])])
