@@ -45,6 +45,7 @@ logger = logging.getLogger(__name__)
 NOISE = -1
 BRUTE_FROM_DIMENSION = 20  # the brute path pays from here (500 documents, one thread)
 _KD_LEAF_SIZE = 40         # HDBSCAN's default leaf_size
+_BLOCK_ROWS = 64           # 256 KB blocks of a 500-document window's distance rows
 
 
 def hdbscan_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
@@ -102,17 +103,30 @@ def _reachability_rows(X: np.ndarray, min_samples: int) -> tuple[np.ndarray, np.
 
     Computed on squared distances with one square root at the end: the square root is monotone, so
     the k-th smallest of a row and the maximum commute with it, and the clip at 0 is the maximum with
-    the (non-negative) squared core distance: the same numbers as the three steps."""
+    the (non-negative) squared core distance: the same numbers as the three steps. After the product,
+    `_BLOCK_ROWS` rows at a time, so that a block's passes stay in cache (the whole matrix and a
+    partitioned copy do not)."""
+    n = X.shape[0]
     squared_norms = np.einsum("ij,ij->i", X, X)
     squared = X @ X.T
-    squared *= -2
-    squared += squared_norms[:, np.newaxis]
-    squared += squared_norms[np.newaxis, :]
-    np.fill_diagonal(squared, 0)
-    squared_core = np.partition(squared, min_samples - 1, axis=1)[:, min_samples - 1]
-    np.maximum(squared_core, 0, out=squared_core)
-    np.maximum(squared, squared_core[:, np.newaxis], out=squared)
-    return np.sqrt(squared, out=squared), np.sqrt(squared_core)
+    squared_core = np.empty(n)
+    scratch = np.empty((min(_BLOCK_ROWS, n), n))
+    kth = min_samples - 1
+    for start in range(0, n, _BLOCK_ROWS):
+        rows = squared[start:start + _BLOCK_ROWS]
+        m = rows.shape[0]
+        rows *= -2
+        rows += squared_norms[start:start + m, np.newaxis]
+        rows += squared_norms[np.newaxis, :]
+        np.fill_diagonal(rows[:, start:start + m], 0)
+        partitioned = scratch[:m]
+        np.copyto(partitioned, rows)
+        partitioned.partition(kth, axis=1)
+        core = np.maximum(partitioned[:, kth], 0)
+        squared_core[start:start + m] = core
+        np.maximum(rows, core[:, np.newaxis], out=rows)
+        np.sqrt(rows, out=rows)
+    return squared, np.sqrt(squared_core)
 
 
 def _mutual_reachability(X: np.ndarray, min_samples: int) -> np.ndarray:
