@@ -159,8 +159,10 @@ def _prim_mst(rows: np.ndarray, core: np.ndarray) -> np.ndarray:
         weights.append(key[current])
         floor[current] = inf
         order.append(current)
+    order = np.fromiter(order, np.int64, n)
     edges = np.empty(n - 1, dtype=MST_edge_dtype)
-    edges["current_node"], edges["next_node"], edges["distance"] = order[:-1], order[1:], weights
+    edges["current_node"], edges["next_node"] = order[:-1], order[1:]
+    edges["distance"] = np.fromiter(weights, np.float64, n - 1)
     return edges
 
 
@@ -181,8 +183,9 @@ def _excess_of_mass_labels(condensed: np.ndarray, n: int) -> np.ndarray:
     births = np.full(max(int(children.max()), root) + 1, np.nan)
     births[children] = condensed["value"]
     births[root] = 0.0
-    stability = np.bincount(parents - root, weights=(condensed["value"] - births[parents]) * condensed["cluster_size"],
-                            minlength=n_clusters).tolist()
+    with np.errstate(invalid="ignore"):  # inf - inf: points that fall out where their cluster was born
+        excess = (condensed["value"] - births[parents]) * condensed["cluster_size"]
+    stability = np.bincount(parents - root, weights=excess, minlength=n_clusters).tolist()
     is_cluster = condensed["cluster_size"] > 1
     cluster_parents = (parents[is_cluster] - root).tolist()
     cluster_children = (children[is_cluster] - root).tolist()
