@@ -12,6 +12,7 @@ from keyplaces.topics import (
 )
 from keyplaces.topics.metrics import match_topics, topic_identity_stability
 from keyplaces.topics.planted import planted_corpus, planted_place_stream
+from keyplaces.topics.plsi import random_start
 
 from keyplaces.types import VocabularyUpdate
 
@@ -329,3 +330,57 @@ def test_window_em_from_the_kept_blocks_never_decreases_the_log_likelihood(strea
         history = np.array(update["em_history"])
         assert history.size == 15
         assert np.all(np.diff(history) >= -slack * np.abs(history[1:])), update
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_over_relaxed_window_em_never_decreases_the_log_likelihood(stream, precision):
+    # Kept steps only raise it; a turned-down one costs an E-step (15 E-steps forced; a plain step
+    # found lower, float32 rounding at convergence, may end the run early).
+    model = feed(IncrementalPLSI(5, window=300, fold_in=50, window_max_iter=15, window_tol=1e-15,
+                                 precision=precision, over_relaxed=True, seed=0), stream.X)
+    fold_ins = [u for u in model.updates_ if u["kind"] == "fold_in"]
+    assert len(fold_ins) == (stream.X.shape[0] - 300) // 50
+    for update in fold_ins:
+        history = np.array(update["em_history"])
+        assert 2 <= history.size <= update["window_e_steps"] <= 15
+        assert update["window_e_steps"] == 15 or precision == "float32"
+        assert np.all(np.diff(history) >= 0.0), update
+    _, cosines = match_topics(stream.p_w_z, model.p_w_z_)
+    assert cosines.mean() >= 0.9
+
+
+def test_over_relaxed_em_is_monotone_and_gets_further_than_plain_em_in_as_many_e_steps():
+    from keyplaces.topics import em
+
+    X = planted_corpus(300, 1000, 6, doc_length=150, seed=5).X
+    theta, phi = random_start(X, 6, np.random.default_rng(0))
+    relaxed = em.run_em(X, theta, phi, 20, 1e-12, over_relaxed=True)
+    plain = em.run_em(X, theta, phi, 20, 1e-12)
+    reference = em.run_em(X, theta, phi, 300, 1e-12).history[-1]  # plain EM, near convergence
+    start = em.normalise_rows(np.zeros((300, 6)))
+    fold_in = em.run_em(X, start, relaxed.phi, 8, 1e-12, fix_phi=True, over_relaxed=True)
+    plain_fold_in = em.run_em(X, start, relaxed.phi, 8, 1e-12, fix_phi=True)
+    for run in (relaxed, fold_in):
+        assert np.all(np.diff(run.history) >= 0.0)
+    assert plain.n_e_steps == len(plain.history) == 20 and relaxed.n_e_steps == 20
+    # the returned parameters are the plain M-step of the last kept E-step
+    assert em.log_likelihood(X, relaxed.theta, relaxed.phi) >= relaxed.history[-1]
+    # measured: 1,006 below the reference against plain EM's 3,466
+    assert reference - relaxed.history[-1] <= 0.5 * (reference - plain.history[-1])
+    assert fold_in.history[-1] > plain_fold_in.history[-1]
+
+
+def test_a_turned_down_over_relaxed_step_falls_back_to_the_plain_em_step(monkeypatch):
+    from keyplaces.topics import em
+
+    X = planted_corpus(200, 800, 5, doc_length=120, seed=6).X
+    theta, phi = random_start(X, 5, np.random.default_rng(1))
+    monkeypatch.setattr(em, "_FIRST_THETA_STEP", 80.0)  # far too long a step: the likelihood falls
+    monkeypatch.setattr(em, "_FIRST_PHI_STEP", 80.0)
+    wild = em.run_em(X, theta, phi, 3, 1e-12, over_relaxed=True)
+    # E-steps: the start, the turned-down step, the plain step from the start
+    assert wild.n_e_steps == 3 and len(wild.history) == 2
+    plain = em.run_em(X, theta, phi, 2, 1e-12)
+    np.testing.assert_allclose(wild.history, plain.history, rtol=1e-13)
+    np.testing.assert_allclose(wild.theta, plain.theta, rtol=1e-10, atol=1e-300)
+    np.testing.assert_allclose(wild.phi, plain.phi, rtol=1e-10, atol=1e-300)

@@ -38,6 +38,13 @@ class TopicsConfig(StrictModel):
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
         "log-likelihood sums stay float64); float32 halves their memory traffic")
+    over_relaxed: bool = Field(
+        False, description="steps 2 and 4 by over-relaxed EM (Salakhutdinov & Roweis 2003; each step kept only if the "
+        "log-likelihood does not fall, else EM's plain step). With window_max_iter=2, fold_in_max_iter=5 a fold-in "
+        "at K=50/10k words took 70-80 ms instead of 126 (CPU, machine loaded), grid ARIs over 5 seeds within "
+        "+-0.02 of plain EM's (window log-likelihood ~1e-3 per token lower; with window_max_iter=3 higher than "
+        "plain EM's 5 iterations); off because it changes EM's path enough to split a visit of "
+        "tests/test_places_discovery.py's route (as does plain EM capped at 3 iterations)")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 
     @model_validator(mode="after")

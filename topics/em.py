@@ -17,6 +17,12 @@ P_d = phi[words(d)] (n_d, K), and uses that block for both q(d, .) = P_d @ theta
 (R @ phi)[d] = r_d @ P_d, two BLAS matrix-vector products on a block that stays in cache. R.T @ theta
 is scipy's CSC product on R's transposed view (no transpose is built).
 
+EM (`run_em`) is over-relaxed: the M-step sets theta[d,z] proportional to theta[d,z] (R @ phi)[d,z]
+and phi[w,z] to phi[w,z] (R.T @ theta)[w,z]; raising those factors to a power > 1 goes further along
+the same direction in log space (positive parameters stay positive, zeros stay zero). A step is kept
+only when the next E-step finds the log-likelihood not lower, else EM's plain step is taken, so the
+history never decreases and the extra cost is an E-step per turned-down step.
+
 Precision: a SparseCounts carries the dtype its products run in (float64 by default; the models use
 float32, which halves the memory traffic of the gathers and sparse products that bound an E-step).
 The parameters, the expected counts the E-step returns and the M-step's normalisation stay float64,
@@ -27,6 +33,7 @@ by ~1e-7 relative and the log-likelihood by ~1e-11 relative, far below EM's incr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -44,6 +51,16 @@ _PARAMETER_FLOOR = 1e-100
 _MIN_ROW_NNZ_FOR_LOOP = 24
 # Largest phi[X.indices] (entries) a fixed-phi EM keeps gathered across its iterations (32 MB).
 _MAX_CACHED_ENTRIES = 1 << 22
+# Over-relaxed EM (see run_em): the exponents of EM's multiplicative update of theta and of phi in
+# the first step of a run, and in the steps after a kept over-relaxed one (a second step as long as
+# the first is mostly turned down). Measured on benchmarks/topics.py's grid (see TopicsConfig).
+_FIRST_THETA_STEP, _FIRST_PHI_STEP = 5.5, 2.5
+_LATER_THETA_STEP, _LATER_PHI_STEP = 2.0, 1.5
+# Fixed-phi EM (see _run_em_fixed_phi): each document's first exponent, its growth after a kept
+# step, its largest value.
+_FOLD_IN_FIRST_STEP = 2.0
+_FOLD_IN_STEP_GROWTH = 1.5
+_FOLD_IN_MAX_STEP = 4.0
 
 
 @dataclass
@@ -52,7 +69,9 @@ class ExpectedCounts:
     when the E-step skipped the words); log_likelihood: sum f(d,w) log q(d,w) under the parameters
     the E-step was run with. ratio: (nnz,) f(d,w) / q(d,w) on X's entries, theta: (n_docs, K) and
     phi: (n_words, K) those parameters (theta in the products' precision), kept so that the word
-    counts of any rows can be formed later without another E-step (`word_counts`)."""
+    counts of any rows can be formed later without another E-step (`word_counts`). doc_factor:
+    (n_docs, K) R @ phi and word_factor: (n_words, K) R.T @ theta (None without the words), in the
+    products' precision: EM's multiplicative factors, n_dz = theta * doc_factor, n_wz = phi * word_factor."""
 
     n_dz: np.ndarray
     n_wz: np.ndarray
@@ -60,6 +79,8 @@ class ExpectedCounts:
     ratio: np.ndarray | None = None
     theta: np.ndarray | None = None
     phi: np.ndarray | None = None
+    doc_factor: np.ndarray | None = None
+    word_factor: np.ndarray | None = None
 
 
 def row_index(X: sp.csr_matrix) -> np.ndarray:
@@ -194,10 +215,13 @@ def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndar
     log_likelihood = _log_likelihood(weights, q)
     n_dz = theta * r_phi
     if need_words:
-        n_wz = phi * (counts.ratio_matrix(ratio).T @ theta_c)
+        r_theta = counts.ratio_matrix(ratio).T @ theta_c
+        n_wz = phi * r_theta
     else:
+        r_theta = None
         n_wz = np.zeros((0, theta.shape[1]))
-    return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood, ratio=ratio, theta=theta_c, phi=phi)
+    return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood, ratio=ratio, theta=theta_c, phi=phi,
+                          doc_factor=r_phi, word_factor=r_theta)
 
 
 def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
@@ -251,16 +275,92 @@ def converged(history: list[float], tol: float) -> bool:
     return abs(current - previous) <= tol * max(abs(current), 1.0)
 
 
+class EMRun(NamedTuple):
+    """The result of `run_em`. theta (n_docs, K), phi (n_words, K): the parameters after the last
+    M-step (EM's plain one); history: the log-likelihood of each kept E-step, non-decreasing;
+    last: the expected counts of the last kept E-step (those theta, phi follow from); n_e_steps:
+    E-steps run, the kept ones and those of over-relaxed steps that were turned down."""
+
+    theta: np.ndarray
+    phi: np.ndarray
+    history: list[float]
+    last: ExpectedCounts
+    n_e_steps: int
+
+
+def _raised(values: np.ndarray, factor: np.ndarray, step, axis: int) -> np.ndarray:
+    """values * factor**step in float64 (a new array): EM's multiplicative update raised to `step`,
+    up to a positive scale per slice along `axis` (the normalisation that follows absorbs it). The
+    factor is divided by its largest value per slice first, so no power overflows."""
+    largest = factor.max(axis=axis, keepdims=True)
+    largest[largest <= 0] = 1
+    out = np.divide(factor, largest, dtype=np.float64)
+    np.power(out, step, out=out)
+    out *= values
+    return out
+
+
+def _m_step(theta: np.ndarray, phi: np.ndarray, expected: ExpectedCounts, steps: tuple[float, float] | None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """theta, phi after EM's M-step from `expected` (the E-step at theta, phi), or with
+    steps = (theta's, phi's exponent) the over-relaxed step: theta[d,z] (R @ phi)[d,z]^theta's and
+    phi[w,z] (R.T @ theta)[w,z]^phi's, normalised (exponent 1 is EM's own step: the normalisation
+    absorbs n(d) and n(z))."""
+    if steps is None:
+        return normalise_rows(expected.n_dz), normalise_columns(expected.n_wz)
+    theta_step, phi_step = steps
+    return (normalise_rows(_raised(theta, expected.doc_factor, theta_step, 1)),
+            normalise_columns(_raised(phi, expected.word_factor, phi_step, 0)))
+
+
 def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
-           fix_phi: bool = False) -> tuple[np.ndarray, np.ndarray, list[float], ExpectedCounts]:
+           fix_phi: bool = False, over_relaxed: bool = False) -> EMRun:
     """EM for theta (and phi unless fix_phi) on X from the given start.
 
-    Returns (theta, phi, log_likelihood history, expected counts of the last E-step). The history
-    holds the log-likelihood of each E-step, i.e. of the parameters before each M-step; EM makes
-    it non-decreasing. With fix_phi the M-step updates only theta: the fold-in of new documents
-    (step 2 of IpLSI); phi's rows of X's words are then gathered once for all iterations when
-    they fit in `_MAX_CACHED_ENTRIES`.
+    Plain EM (over_relaxed False): the history holds the log-likelihood of each E-step, i.e. of the
+    parameters before each M-step; EM makes it non-decreasing. With fix_phi the M-step updates only
+    theta (the fold-in of new documents, step 2 of IpLSI); phi's rows of X's words are then
+    gathered once for all iterations when they fit in `_MAX_CACHED_ENTRIES`.
+
+    over_relaxed: at most max_iter E-steps; stops when the kept log-likelihood changes by less than tol relative
+    (`converged`). Each step after an E-step is over-relaxed (Salakhutdinov & Roweis 2003: EM's
+    multiplicative update raised to a power, see `_m_step`; the first step of a run by
+    _FIRST_*_STEP, later ones by _LATER_*_STEP) and kept only if the next E-step finds the
+    log-likelihood not lower; otherwise EM's plain step is taken from the last kept point, which
+    EM guarantees does not lower it. A plain step found lower (float32 rounding at convergence)
+    ends the run. The last M-step is always the plain one, so the returned parameters are EM's
+    from the last kept E-step.
+
+    With fix_phi only theta is updated (the fold-in of new documents, step 2 of IpLSI): the
+    documents are then independent and each keeps or turns down its own step (`_run_em_fixed_phi`).
     """
+    counts_x = X if isinstance(X, SparseCounts) else SparseCounts(X)
+    if not over_relaxed:
+        return _run_plain_em(counts_x, theta, phi, max_iter, tol, fix_phi)
+    if fix_phi:
+        return _run_em_fixed_phi(counts_x, theta, phi, max_iter, tol)
+    expected = e_step(counts_x, theta, phi)
+    history = [expected.log_likelihood]
+    n_e_steps, steps = 1, (_FIRST_THETA_STEP, _FIRST_PHI_STEP)
+    while n_e_steps < max_iter and not converged(history, tol):
+        theta_try, phi_try = _m_step(theta, phi, expected, steps)
+        trial = e_step(counts_x, theta_try, phi_try)
+        n_e_steps += 1
+        if trial.log_likelihood >= history[-1]:
+            theta, phi, expected = theta_try, phi_try, trial
+            history.append(trial.log_likelihood)
+            steps = (_LATER_THETA_STEP, _LATER_PHI_STEP)
+        elif steps is not None:
+            steps = None
+        else:
+            break
+    theta, phi = _m_step(theta, phi, expected, None)
+    return EMRun(theta, phi, history, expected, n_e_steps)
+
+
+def _run_plain_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
+                   fix_phi: bool = False) -> EMRun:
+    """EM without over-relaxation: every E-step recorded, the M-step EM's own."""
     counts_x = X if isinstance(X, SparseCounts) else SparseCounts(X)
     if fix_phi and counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES:
         return _run_em_cached_phi(counts_x, theta, phi, max_iter, tol)
@@ -274,11 +374,11 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
             phi = normalise_columns(counts.n_wz)
         if converged(history, tol):
             break
-    return theta, phi, history, counts
+    return EMRun(theta, phi, history, counts, len(history))
 
 
 def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
-                       ) -> tuple[np.ndarray, np.ndarray, list[float], ExpectedCounts]:
+                       ) -> EMRun:
     """run_em(fix_phi=True) with phi[X.indices] gathered once: the same iterates, fewer gathers."""
     X = counts_x.X
     phi_c = counts_x.cast(phi)
@@ -294,7 +394,62 @@ def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarra
         theta = normalise_rows(counts.n_dz)
         if converged(history, tol):
             break
-    return theta, phi, history, counts
+    return EMRun(theta, phi, history, counts, len(history))
+
+
+def _doc_log_likelihoods(counts: SparseCounts, weights: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(n_docs,) float64 sum_w f(d,w) log q(d,w) of each document (0 for an empty one)."""
+    terms = weights * np.log(q, dtype=np.float64)
+    out = np.zeros(counts.X.shape[0])
+    nonempty = counts.row_lengths > 0
+    if terms.size:
+        out[nonempty] = np.add.reduceat(terms, counts.X.indptr[:-1][nonempty])
+    return out
+
+
+def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
+                      ) -> EMRun:
+    """run_em(fix_phi=True). With phi fixed each document is its own EM problem: each takes its own
+    over-relaxed step theta[d] * (R @ phi)[d]^step (step from _FOLD_IN_FIRST_STEP, times
+    _FOLD_IN_STEP_GROWTH after each kept step, at most _FOLD_IN_MAX_STEP) and keeps it only if its
+    own log-likelihood did not decrease; a document that turns its step down stays where it was
+    and takes the plain EM step next. The history is the sum over documents, non-decreasing.
+    phi's rows of X's words are gathered once for all iterations when they fit in
+    `_MAX_CACHED_ENTRIES`."""
+    X = counts_x.X
+    phi_c = counts_x.cast(phi)
+    cached = counts_x.use_row_loop and X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES
+    gathered = phi_c.take(X.indices, axis=0) if cached else None
+
+    def kernel(theta_now: np.ndarray):
+        theta_c = counts_x.cast(theta_now)
+        if counts_x.use_row_loop:
+            q, ratio, r_phi = _row_loop(counts_x, theta_c, phi_c, counts_x.data, gathered)
+        else:
+            q, ratio, r_phi = _vectorised(counts_x, theta_c, phi_c, counts_x.data)
+        return theta_c, q, ratio, r_phi, _doc_log_likelihoods(counts_x, X.data, q)
+
+    theta = theta.copy()
+    theta_c, q, ratio, r_phi, doc_ll = kernel(theta)
+    history = [float(doc_ll.sum())]
+    steps = np.full(X.shape[0], _FOLD_IN_FIRST_STEP)
+    n_e_steps = 1
+    while n_e_steps < max_iter and not converged(history, tol):
+        theta_try = normalise_rows(_raised(theta, r_phi, steps[:, None], 1))
+        theta_c_try, q_try, ratio_try, r_phi_try, doc_ll_try = kernel(theta_try)
+        n_e_steps += 1
+        kept = doc_ll_try >= doc_ll
+        if not kept.any():
+            break
+        theta[kept], theta_c[kept], r_phi[kept], doc_ll[kept] = (
+            theta_try[kept], theta_c_try[kept], r_phi_try[kept], doc_ll_try[kept])
+        kept_entries = np.repeat(kept, counts_x.row_lengths)
+        q[kept_entries], ratio[kept_entries] = q_try[kept_entries], ratio_try[kept_entries]
+        steps = np.where(kept, np.minimum(steps * _FOLD_IN_STEP_GROWTH, _FOLD_IN_MAX_STEP), 1.0)
+        history.append(float(doc_ll.sum()))
+    expected = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])), log_likelihood=history[-1],
+                              ratio=ratio, theta=theta_c, phi=phi, doc_factor=r_phi)
+    return EMRun(normalise_rows(expected.n_dz), phi, history, expected, n_e_steps)
 
 
 def fold_in_words(X: sp.csr_matrix | SparseCounts, p_d_z: np.ndarray, p_z_w: np.ndarray, max_iter: int,

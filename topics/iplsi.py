@@ -12,7 +12,12 @@ batch pLSI; every later batch of `fold_in` documents updates the model in the pa
 4. p(z|w,d) is assembled from the blocks (old docs x old words, new docs x old words, new docs x
    new words; old docs x new words is zero), p(w|z) and p(z|d) follow from it, and EM runs on the
    whole window until the relative change of log-likelihood falls below `window_tol` (at most
-   `window_max_iter` iterations).
+   `window_max_iter` E-steps).
+
+With `over_relaxed` (off by default) the EM of steps 2 and 4 is over-relaxed
+(`keyplaces.topics.em.run_em`): a step raises EM's multiplicative update to a power and is kept
+only if the log-likelihood did not fall, else EM's plain step is taken, so each history stays
+non-decreasing; step 2 does this per document (see TopicsConfig.over_relaxed for what it buys).
 
 The blocks are the posteriors steps 1-3 already hold, as the paper's step 4 says ("calculated in
 Steps (1)-(3)"): old docs x old words are those of the previous update's last window E-step, its
@@ -100,7 +105,8 @@ class IncrementalPLSI(BufferedWindowModel):
       updates_: one dict per update (sizes, iterations, EM history, seconds).
 
     precision: "float32" (default) or "float64", the arithmetic of the E-step's products; the
-    parameters above stay float64 either way (see keyplaces.topics.em).
+    parameters above stay float64 either way (see keyplaces.topics.em). over_relaxed: steps 2 and
+    4 by over-relaxed EM (window_max_iter and fold_in_max_iter then count E-steps).
 
     Documents are buffered: an update runs when `initial_size` (first) or `fold_in` (later)
     documents are pending, so the result does not depend on how the caller batches them.
@@ -110,7 +116,7 @@ class IncrementalPLSI(BufferedWindowModel):
     def __init__(self, n_topics: int = 10, window: int = 500, fold_in: int = 50,
                  initial_size: int | None = None, init_max_iter: int = 200, init_tol: float = 1e-6,
                  fold_in_max_iter: int = 10, fold_in_tol: float = 1e-4, window_max_iter: int = 5,
-                 window_tol: float = 1e-4, precision: str = "float32", seed: int = 0):
+                 window_tol: float = 1e-4, precision: str = "float32", over_relaxed: bool = False, seed: int = 0):
         self.n_topics = n_topics
         self.window = window
         self.fold_in = fold_in
@@ -122,6 +128,7 @@ class IncrementalPLSI(BufferedWindowModel):
         self.window_max_iter = window_max_iter
         self.window_tol = window_tol
         self.precision = precision
+        self.over_relaxed = over_relaxed
         self.seed = seed
         self._init_buffer()
 
@@ -162,9 +169,8 @@ class IncrementalPLSI(BufferedWindowModel):
         n_model_words = self.p_w_z_.shape[0]
         X = with_n_words(X, n_model_words) if X.shape[1] <= n_model_words else X[:, :n_model_words]
         theta = normalise_rows(np.zeros((X.shape[0], self.n_topics)))
-        theta, _, _, _ = run_em(self._counts(X), theta, self.p_w_z_, max_iter or self.fold_in_max_iter,
-                                self.fold_in_tol, fix_phi=True)
-        return theta
+        return run_em(self._counts(X), theta, self.p_w_z_, max_iter or self.fold_in_max_iter, self.fold_in_tol,
+                      fix_phi=True).theta
 
     # ------------------------------------------------------------------ updates
 
@@ -188,7 +194,7 @@ class IncrementalPLSI(BufferedWindowModel):
 
     def _initial_fit(self, X: sp.csr_matrix, ids: np.ndarray) -> dict:
         theta, phi = random_start(X, self.n_topics, np.random.default_rng(self.seed))
-        theta, phi, history, last = run_em(self._counts(X), theta, phi, self.init_max_iter, self.init_tol)
+        theta, phi, history, last, _ = run_em(self._counts(X), theta, phi, self.init_max_iter, self.init_tol)
         self.X_, self.doc_ids_, self.p_z_d_, self.p_w_z_ = X, ids, theta, phi
         self._last_window_e_step = _KeptEStep(last, X)
         self.window_start_ = 0
@@ -217,8 +223,9 @@ class IncrementalPLSI(BufferedWindowModel):
         # Step 2: fold in the new documents over the old words, p(w_old|z) fixed.
         new_old_counts = self._counts(keep_columns(X_batch, old_words))
         theta_new = normalise_rows(np.zeros((X_batch.shape[0], K)))
-        theta_new, _, fold_history, new_block = run_em(
-            new_old_counts, theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True)
+        theta_new, _, fold_history, new_block, _ = run_em(
+            new_old_counts, theta_new, phi_old, self.fold_in_max_iter, self.fold_in_tol, fix_phi=True,
+            over_relaxed=self.over_relaxed)
         clock.append(time.process_time())
 
         # Step 3: add the new words with p(d_new|z) fixed (equations 9 and 11).
@@ -247,8 +254,9 @@ class IncrementalPLSI(BufferedWindowModel):
         X_window = sp.vstack([X_old, X_batch], format="csr")
         window_counts = self._counts(X_window)
         clock.append(time.process_time())
-        theta, phi, history, last = run_em(window_counts, normalise_rows(n_dz), normalise_columns(n_wz),
-                                           self.window_max_iter, self.window_tol)
+        theta, phi, history, last, window_e_steps = run_em(
+            window_counts, normalise_rows(n_dz), normalise_columns(n_wz), self.window_max_iter, self.window_tol,
+            over_relaxed=self.over_relaxed)
         clock.append(time.process_time())
 
         self.X_, self.p_z_d_, self.p_w_z_ = X_window, theta, phi
@@ -260,7 +268,7 @@ class IncrementalPLSI(BufferedWindowModel):
                      word_iterations, len(history))
         return {"kind": "fold_in", "n_docs": X_batch.shape[0], "n_removed": n_removed,
                 "n_new_words": int(new_word_ids.size), "fold_in_iterations": len(fold_history),
-                "word_iterations": word_iterations, "em_history": history,
+                "word_iterations": word_iterations, "em_history": history, "window_e_steps": window_e_steps,
                 "step_cpu_seconds": np.diff(clock).tolist()}
 
     def _kept_old_block(self, kept: _KeptEStep, n_removed: int, old_words: np.ndarray
@@ -292,4 +300,4 @@ def make_topic_model(config: TopicsConfig, run_seed: int = 0):
         initial_size=config.initial_size, init_max_iter=config.init_max_iter,
         init_tol=config.init_tol, fold_in_max_iter=config.fold_in_max_iter,
         fold_in_tol=config.fold_in_tol, window_max_iter=config.window_max_iter,
-        window_tol=config.window_tol, precision=config.precision, seed=run_seed if config.seed is None else config.seed)
+        window_tol=config.window_tol, precision=config.precision, over_relaxed=config.over_relaxed, seed=run_seed if config.seed is None else config.seed)

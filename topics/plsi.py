@@ -50,7 +50,7 @@ class PLSI:
         """X: (n_docs, n_words) counts, sparse or dense."""
         X = as_counts(X)
         theta, phi = random_start(X, self.n_topics, np.random.default_rng(self.seed))
-        self.p_z_d_, self.p_w_z_, self.log_likelihood_, _ = run_em(
+        self.p_z_d_, self.p_w_z_, self.log_likelihood_, _, self.n_e_steps_ = run_em(
             SparseCounts(X, np.dtype(self.precision)), theta, phi, self.max_iter, self.tol)
         self.n_iter_ = len(self.log_likelihood_)
         logger.debug("pLSI: %d docs, %d iterations, log-likelihood %.6g",
@@ -65,9 +65,7 @@ class PLSI:
         X = X[:, :n_words] if X.shape[1] > n_words else sp.csr_matrix(
             (X.data, X.indices, X.indptr), shape=(X.shape[0], n_words))
         theta = normalise_rows(np.zeros((X.shape[0], self.n_topics)))
-        theta, _, _, _ = run_em(SparseCounts(X, np.dtype(self.precision)), theta, self.p_w_z_, max_iter, tol,
-                                fix_phi=True)
-        return theta
+        return run_em(SparseCounts(X, np.dtype(self.precision)), theta, self.p_w_z_, max_iter, tol, fix_phi=True).theta
 
     def score(self, X) -> float:
         """Log-likelihood of the training documents X under the fitted model."""
