@@ -249,21 +249,22 @@ class PlaceDiscovery:
         return np.array([self._selected_label.get(int(f), self._carried_label.get(int(f), NOISE))
                          for f in frame_ids], dtype=np.int64)
 
-    def place_groups(self, eps: float | None = None, same_place=()) -> np.ndarray:
+    def place_groups(self, eps: float | None = None, same_place=(), chain_signatures: bool = True) -> np.ndarray:
         """(n_key_places,) int64 group of each key-place: the same area on another lap (spatial), or
         the same appearance on another day (temporal). Key-places share a group when their topic
-        signatures are chained within `eps` (default: the DBSCAN Eps), or when `same_place` - pairs
-        of key-place ids, such as the two ends of a verified loop - links them, directly or through
-        others. Groups are numbered by their first key-place."""
+        signatures are chained within `eps` (default: the DBSCAN Eps; not with chain_signatures
+        False), or when `same_place` - pairs of key-place ids, such as the two ends of a verified
+        loop - links them, directly or through others. Groups are numbered by their first key-place."""
         n = len(self.key_places_)
         if n == 0:
             return np.zeros(0, dtype=np.int64)
-        signatures = np.vstack([k.topic_signature for k in self.key_places_])
-        chained = DBSCAN(eps=eps or self.eps, min_samples=1).fit(signatures).labels_
         pairs = [(i, j) for i, j in same_place if 0 <= i < n and 0 <= j < n]
-        first_of_chain = {}
-        for i, chain in enumerate(chained):
-            pairs.append((first_of_chain.setdefault(int(chain), i), i))
+        if chain_signatures:
+            signatures = np.vstack([k.topic_signature for k in self.key_places_])
+            chained = DBSCAN(eps=eps or self.eps, min_samples=1).fit(signatures).labels_
+            first_of_chain = {}
+            for i, chain in enumerate(chained):
+                pairs.append((first_of_chain.setdefault(int(chain), i), i))
         rows, cols = np.array(pairs, dtype=np.int64).reshape(-1, 2).T
         links = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
         _, component = connected_components(links, directed=False)
@@ -272,10 +273,11 @@ class PlaceDiscovery:
         renumber[np.argsort(np.argsort(first))] = np.arange(first.size)
         return renumber[component]
 
-    def grouped_frame_labels(self, eps: float | None = None, frame_ids=None, same_place=()) -> np.ndarray:
+    def grouped_frame_labels(self, eps: float | None = None, frame_ids=None, same_place=(),
+                             chain_signatures: bool = True) -> np.ndarray:
         """frame_labels() with each key-place id replaced by its place group (-1 stays -1)."""
         labels = self.frame_labels(frame_ids)
-        groups = self.place_groups(eps, same_place)
+        groups = self.place_groups(eps, same_place, chain_signatures)
         out = np.full(labels.shape, NOISE, dtype=np.int64)
         out[labels != NOISE] = groups[labels[labels != NOISE]]
         return out

@@ -146,3 +146,6 @@ def test_place_groups_join_chained_signatures_and_given_same_place_pairs():
     # a verified loop between 1 and 3 makes them one place; between 3 and 0, 3 joins the first group
     np.testing.assert_array_equal(discovery.place_groups(same_place=[(1, 3)]), [0, 1, 0, 1])
     np.testing.assert_array_equal(discovery.place_groups(same_place=[(3, 0)]), [0, 1, 0, 0])
+    # without chaining, only the given pairs join key-places
+    np.testing.assert_array_equal(discovery.place_groups(same_place=[(1, 3)], chain_signatures=False), [0, 1, 2, 1])
+    np.testing.assert_array_equal(discovery.place_groups(chain_signatures=False), [0, 1, 2, 3])
