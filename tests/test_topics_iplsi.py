@@ -322,7 +322,7 @@ def test_window_em_from_the_kept_blocks_never_decreases_the_log_likelihood(strea
     # window's log-likelihood (15 iterations forced by a tolerance EM cannot meet). float32
     # products perturb each q(d,w) by ~1e-7 relative, hence the 1e-9 relative slack there.
     model = feed(IncrementalPLSI(5, window=300, fold_in=50, window_max_iter=15, window_tol=1e-15,
-                                 precision=precision, seed=0), stream.X)
+                                 precision=precision, over_relaxed=False, seed=0), stream.X)
     slack = 0.0 if precision == "float64" else 1e-9
     fold_ins = [u for u in model.updates_ if u["kind"] == "fold_in"]
     assert len(fold_ins) == (stream.X.shape[0] - 300) // 50

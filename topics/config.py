@@ -27,24 +27,24 @@ class TopicsConfig(StrictModel):
         None, ge=1, description="documents of the initial batch pLSI; None = the window size")
     init_max_iter: int = Field(200, ge=1, description="EM iterations of the initial batch pLSI")
     init_tol: float = Field(1e-6, gt=0, description="relative log-likelihood change ending the initial EM")
-    fold_in_max_iter: int = Field(10, ge=1, description="EM iterations of steps 2 and 3 (new documents, new words)")
+    fold_in_max_iter: int = Field(5, ge=1, description="EM E-steps of steps 2 and 3 (new documents, new words); "
+                                  "5 over-relaxed ones reach about the log-likelihood of 10 plain iterations")
     fold_in_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending steps 2 and 3")
-    window_max_iter: int = Field(5, ge=1, description="EM iterations on the window in step 4 (the paper: 5-15; "
-                                 "warm-started, K <= 10 converges in 2-5, larger K keeps creeping). Each costs "
-                                 "about 20 ms at K=50/10k words; capped at 1 a fold-in costs about a third, but "
-                                 "the places suffer: benchmarks/topics.py ARI at K=20/30/50 x 10k words "
-                                 "0.96/0.72/0.45 -> 0.87/0.68/0.40")
+    window_max_iter: int = Field(2, ge=1, description="EM E-steps on the window in step 4 (the paper: 5-15 "
+                                 "iterations). Each costs about 20 ms at K=50/10k words. With over-relaxed EM, 2 "
+                                 "leave the window's log-likelihood ~1e-3 per token below 5 plain iterations, and 3 "
+                                 "above them; plain EM capped at 1 lost places (benchmarks/topics.py ARI at "
+                                 "K=20/30/50 x 10k words 0.96/0.72/0.45 -> 0.87/0.68/0.40)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
         "log-likelihood sums stay float64); float32 halves their memory traffic")
     over_relaxed: bool = Field(
-        False, description="steps 2 and 4 by over-relaxed EM (Salakhutdinov & Roweis 2003; each step kept only if the "
-        "log-likelihood does not fall, else EM's plain step). With window_max_iter=2, fold_in_max_iter=5 a fold-in "
-        "at K=50/10k words took 70-80 ms instead of 126 (CPU, machine loaded), grid ARIs over 5 seeds within "
-        "+-0.02 of plain EM's (window log-likelihood ~1e-3 per token lower; with window_max_iter=3 higher than "
-        "plain EM's 5 iterations); off because it changes EM's path enough to split a visit of "
-        "tests/test_places_discovery.py's route (as does plain EM capped at 3 iterations)")
+        True, description="steps 2 and 4 by over-relaxed EM (Salakhutdinov & Roweis 2003; each step kept only if the "
+        "log-likelihood does not fall, else EM's plain step). Against plain EM with 5 window and 10 fold-in "
+        "iterations: a fold-in at K=50/5k words 45 ms instead of 90-93, at K=50/10k 70-80 ms instead of 126 "
+        "(loaded machine); benchmarks/topics.py grid ARIs over 5 seeds within +-0.02, the README run's "
+        "segmentation ARI 0.456 -> 0.493")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 
     @model_validator(mode="after")

@@ -14,7 +14,7 @@ batch pLSI; every later batch of `fold_in` documents updates the model in the pa
    whole window until the relative change of log-likelihood falls below `window_tol` (at most
    `window_max_iter` E-steps).
 
-With `over_relaxed` (off by default) the EM of steps 2 and 4 is over-relaxed
+With `over_relaxed` (the default) the EM of steps 2 and 4 is over-relaxed
 (`keyplaces.topics.em.run_em`): a step raises EM's multiplicative update to a power and is kept
 only if the log-likelihood did not fall, else EM's plain step is taken, so each history stays
 non-decreasing; step 2 does this per document (see TopicsConfig.over_relaxed for what it buys).
@@ -115,8 +115,8 @@ class IncrementalPLSI(BufferedWindowModel):
 
     def __init__(self, n_topics: int = 10, window: int = 500, fold_in: int = 50,
                  initial_size: int | None = None, init_max_iter: int = 200, init_tol: float = 1e-6,
-                 fold_in_max_iter: int = 10, fold_in_tol: float = 1e-4, window_max_iter: int = 5,
-                 window_tol: float = 1e-4, precision: str = "float32", over_relaxed: bool = False, seed: int = 0):
+                 fold_in_max_iter: int = 5, fold_in_tol: float = 1e-4, window_max_iter: int = 2,
+                 window_tol: float = 1e-4, precision: str = "float32", over_relaxed: bool = True, seed: int = 0):
         self.n_topics = n_topics
         self.window = window
         self.fold_in = fold_in
