@@ -32,8 +32,8 @@ class TopicsConfig(StrictModel):
     fold_in_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending steps 2 and 3")
     window_max_iter: int = Field(2, ge=1, description="EM E-steps on the window in step 4 (the paper: 5-15 "
                                  "iterations). Each costs about 20 ms at K=50/10k words. With over-relaxed EM, 2 "
-                                 "leave the window's log-likelihood ~1e-3 per token below 5 plain iterations, and 3 "
-                                 "above them; plain EM capped at 1 lost places (benchmarks/topics.py ARI at "
+                                 "leave the window's log-likelihood 0.002-0.007 nats per token below 5 plain "
+                                 "iterations, and 3 above them; plain EM capped at 1 lost places (benchmarks/topics.py ARI at "
                                  "K=20/30/50 x 10k words 0.96/0.72/0.45 -> 0.87/0.68/0.40)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     precision: Literal["float32", "float64"] = Field(
