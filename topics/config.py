@@ -33,8 +33,9 @@ class TopicsConfig(StrictModel):
     window_max_iter: int = Field(2, ge=1, description="EM E-steps on the window in step 4 (the paper: 5-15 "
                                  "iterations). Each costs about 20 ms at K=50/10k words. With over-relaxed EM, 2 "
                                  "leave the window's log-likelihood 0.002-0.007 nats per token below 5 plain "
-                                 "iterations, and 3 above them; plain EM capped at 1 lost places (benchmarks/topics.py ARI at "
-                                 "K=20/30/50 x 10k words 0.96/0.72/0.45 -> 0.87/0.68/0.40)")
+                                 "iterations, and 3 above them; plain EM capped at 1 lost places "
+                                 "(benchmarks/topics.py ARI at K=20/30/50 x 10k words 0.96/0.72/0.45 -> "
+                                 "0.87/0.68/0.40)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
@@ -42,8 +43,8 @@ class TopicsConfig(StrictModel):
     over_relaxed: bool = Field(
         True, description="steps 2 and 4 by over-relaxed EM (Salakhutdinov & Roweis 2003; each step kept only if the "
         "log-likelihood does not fall, else EM's plain step). Against plain EM with 5 window and 10 fold-in "
-        "iterations: a fold-in at K=50/5k words 45 ms instead of 90-93, at K=50/10k 70-80 ms instead of 126 "
-        "(loaded machine); benchmarks/topics.py grid ARIs over 5 seeds within +-0.02, the README run's "
+        "iterations, python3 benchmarks/topics.py --no-lda: a fold-in at K=50 x 5k / 10k words 46 / 68 ms instead "
+        "of 86-93 / 126, ARIs of the grid's 8 rows no lower (K=50 x 5k 0.39 -> 0.56); the README run's "
         "segmentation ARI 0.456 -> 0.493")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 
