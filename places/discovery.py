@@ -348,9 +348,6 @@ class PlaceDiscovery:
         carried = ~known & (owners != NOISE)
         self._carried_label.update(zip(member_ids[carried].tolist(), owners[carried].tolist()))
 
-    def _label_of(self, frame: int) -> int:
-        return self._selected_label.get(frame, self._carried_label.get(frame, NOISE))
-
 
 def make_place_discovery(config: PlacesConfig, fold_in: int) -> PlaceDiscovery:
     """The PlaceDiscovery of a PlacesConfig; the region is as wide as the topic fold-in unless set."""
