@@ -358,11 +358,16 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
     return EMRun(theta, phi, history, expected, n_e_steps)
 
 
-def _run_plain_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
-                   fix_phi: bool = False) -> EMRun:
+def _phi_rows_fit_cache(counts_x: SparseCounts, phi: np.ndarray) -> bool:
+    """True when a fixed-phi EM gathers phi[X.indices] once for all its iterations: the row loop's
+    path, at most `_MAX_CACHED_ENTRIES` entries."""
+    return counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES
+
+
+def _run_plain_em(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
+                  fix_phi: bool = False) -> EMRun:
     """EM without over-relaxation: every E-step recorded, the M-step EM's own."""
-    counts_x = X if isinstance(X, SparseCounts) else SparseCounts(X)
-    if fix_phi and counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES:
+    if fix_phi and _phi_rows_fit_cache(counts_x, phi):
         return _run_em_cached_phi(counts_x, theta, phi, max_iter, tol)
     history: list[float] = []
     counts = None
@@ -418,8 +423,7 @@ def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray
     `_MAX_CACHED_ENTRIES`."""
     X = counts_x.X
     phi_c = counts_x.cast(phi)
-    cached = counts_x.use_row_loop and X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES
-    gathered = phi_c.take(X.indices, axis=0) if cached else None
+    gathered = phi_c.take(X.indices, axis=0) if _phi_rows_fit_cache(counts_x, phi) else None
 
     def kernel(theta_now: np.ndarray):
         theta_c = counts_x.cast(theta_now)
