@@ -164,13 +164,14 @@ class IncrementalPLSI(BufferedWindowModel):
         return self
 
     def transform(self, X, max_iter: int | None = None) -> np.ndarray:
-        """p(z|d) (n_docs, K) of documents folded in with p(w|z) fixed, the model unchanged."""
+        """p(z|d) (n_docs, K) of documents folded in with p(w|z) fixed, the model unchanged (step 2's
+        EM, over-relaxed when the model's is)."""
         X = as_counts(X)
         n_model_words = self.p_w_z_.shape[0]
         X = with_n_words(X, n_model_words) if X.shape[1] <= n_model_words else X[:, :n_model_words]
         theta = normalise_rows(np.zeros((X.shape[0], self.n_topics)))
         return run_em(self._counts(X), theta, self.p_w_z_, max_iter or self.fold_in_max_iter, self.fold_in_tol,
-                      fix_phi=True).theta
+                      fix_phi=True, over_relaxed=self.over_relaxed).theta
 
     # ------------------------------------------------------------------ updates
 
