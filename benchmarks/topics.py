@@ -242,8 +242,8 @@ def main() -> None:
     options = config.model_dump(include=set(options))
     print(f"IpLSI vs online LDA: window {WINDOW}, fold-in {FOLD_IN}, {args.doc_length} tokens/document, "
           f"{n_fold_ins} fold-ins per row, CPU time, one BLAS thread; IpLSI window EM at most "
-          f"{config.window_max_iter} iterations (tol {config.window_tol:g}), steps 2-3 at most "
-          f"{config.fold_in_max_iter}; E-step products in {config.precision}; places by {args.clustering.upper()}, "
+          f"{config.window_max_iter} E-steps (tol {config.window_tol:g}), steps 2-3 at most "
+          f"{config.fold_in_max_iter}{', over-relaxed' if config.over_relaxed else ''}; E-step products in {config.precision}; places by {args.clustering.upper()}, "
           f"MinPts 5" + (f", Eps {args.eps}" if args.clustering == "dbscan" else ""))
     header = ("K", "words", "nnz/doc", "init_ms", "init_iter", "fold_med_ms", "fold_max_ms", "win_iter_med",
               "places_med_ms", "places_max_ms", "ARI")

@@ -17,9 +17,9 @@ P_d = phi[words(d)] (n_d, K), and uses that block for both q(d, .) = P_d @ theta
 (R @ phi)[d] = r_d @ P_d, two BLAS matrix-vector products on a block that stays in cache. R.T @ theta
 is scipy's CSC product on R's transposed view (no transpose is built).
 
-EM (`run_em`) is over-relaxed: the M-step sets theta[d,z] proportional to theta[d,z] (R @ phi)[d,z]
-and phi[w,z] to phi[w,z] (R.T @ theta)[w,z]; raising those factors to a power > 1 goes further along
-the same direction in log space (positive parameters stay positive, zeros stay zero). A step is kept
+Over-relaxed EM (`run_em(over_relaxed=True)`, IpLSI's default): EM's M-step sets theta[d,z]
+proportional to theta[d,z] (R @ phi)[d,z] and phi[w,z] to phi[w,z] (R.T @ theta)[w,z]; raising
+those factors to a power > 1 goes further along the same direction in log space (positive parameters stay positive, zeros stay zero). A step is kept
 only when the next E-step finds the log-likelihood not lower, else EM's plain step is taken, so the
 history never decreases and the extra cost is an E-step per turned-down step.
 

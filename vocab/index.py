@@ -20,8 +20,8 @@ jobs): KITTI 06 (342 words, 2,903 leaves) 2.8 ms median per frame (3.7 before th
 `ForestIndex._visits`), the synthetic world (3,093 words, 18,771 leaves) 7.2 ms (10.6 before).
 Replaying the synthetic world's frames with its final vocabulary: ORB bits 0.1 ms, projection 0.3,
 root search 4.9 (its float32 product alone 2.8), nearest leaves 1.1, bag of words 0.15. So the
-3 ms of issue 5 is met on KITTI and out of reach of an exact search over 3,093 roots: every exact
-pruning tried leaves nearly all (feature, root) pairs to score (see `_visits`). An approximate
+3 ms of issue 5 is on the line on KITTI (2.7-3.5 ms in quiet runs of benchmarks/vocab.py across
+two sessions) and out of reach of an exact search over 3,093 roots: every exact pruning tried leaves nearly all (feature, root) pairs to score (see `_visits`). An approximate
 search does not get there at 99.5 % of words unchanged either (the synthetic world's last frames,
 roots grouped by k-means into 32, the nearest groups probed): 96.3 % of the words are the same
 with 25 % of the roots searched, 98.8 % with 37 %, 99.65 % with 50 %; half the product saves
