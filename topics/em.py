@@ -107,7 +107,8 @@ class SparseCounts:
         self.use_row_loop = X.nnz >= _MIN_ROW_NNZ_FOR_LOOP * max(X.shape[0], 1)
         if self.use_row_loop:
             self.bounds = X.indptr.tolist()
-            self.row_words = np.split(X.indices, X.indptr[1:-1])
+            indices, bounds = X.indices, self.bounds
+            self.row_words = [indices[bounds[d]:bounds[d + 1]] for d in range(X.shape[0])]  # np.split is slower
             self.nonempty_rows = np.flatnonzero(self.row_lengths).tolist()
             self.rows = None
         else:
@@ -224,14 +225,21 @@ def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndar
                           doc_factor=r_phi, word_factor=r_theta)
 
 
-def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
-    """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
-    ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
+def word_factor(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """(n_words, K) R[start:stop].T @ theta[start:stop] in the products' precision: the documents
+    start:stop's share of `expected.word_factor`, from an E-step `expected` that ran on X (its ratio
+    and theta), no new E-step."""
     stop = X.shape[0] if stop is None else stop
     first, last = X.indptr[start], X.indptr[stop]
     R = sp.csr_matrix((expected.ratio[first:last], X.indices[first:last], X.indptr[start:stop + 1] - first),
                       shape=(stop - start, X.shape[1]))
-    return expected.phi * (R.T @ expected.theta[start:stop])
+    return R.T @ expected.theta[start:stop]
+
+
+def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
+    ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
+    return expected.phi * word_factor(X, expected, start, stop)
 
 
 def _flush_tiny(probabilities: np.ndarray) -> np.ndarray:
@@ -251,19 +259,24 @@ def normalise_rows(counts: np.ndarray) -> np.ndarray:
     return _flush_tiny(out)
 
 
-def normalise_columns(counts: np.ndarray) -> np.ndarray:
+def normalise_columns(counts: np.ndarray, overwrite: bool = False) -> np.ndarray:
     """Columns scaled to sum to 1; an all-zero column stays zero (a topic with no mass).
-    Entries below `_PARAMETER_FLOOR` become 0."""
-    return _flush_tiny(rescale_columns(counts))
+    Entries below `_PARAMETER_FLOOR` become 0. overwrite: scale `counts` in place (the caller's
+    own float64 array, not needed afterwards) instead of a new array."""
+    return _flush_tiny(rescale_columns(counts, overwrite))
 
 
-def rescale_columns(probabilities: np.ndarray) -> np.ndarray:
-    """Columns of non-negative `probabilities` scaled to sum to 1 (a new array), an all-zero column
-    stays zero: normalise_columns without its flush, enough for columns already free of tiny entries
-    that only lost entries (every scale is at least 1, so no entry can become subnormal)."""
+def rescale_columns(probabilities: np.ndarray, overwrite: bool = False) -> np.ndarray:
+    """Columns of non-negative `probabilities` scaled to sum to 1 (a new array, or `probabilities`
+    itself with overwrite), an all-zero column stays zero: normalise_columns without its flush,
+    enough for columns already free of tiny entries that only lost entries (every scale is at
+    least 1, so no entry can become subnormal)."""
     totals = probabilities.sum(axis=0)
     scale = np.zeros_like(totals)
     np.divide(1.0, totals, out=scale, where=totals > 0)
+    if overwrite:
+        probabilities *= scale
+        return probabilities
     return probabilities * scale
 
 
@@ -310,7 +323,7 @@ def _m_step(theta: np.ndarray, phi: np.ndarray, expected: ExpectedCounts, steps:
         return normalise_rows(expected.n_dz), normalise_columns(expected.n_wz)
     theta_step, phi_step = steps
     return (normalise_rows(_raised(theta, expected.doc_factor, theta_step, 1)),
-            normalise_columns(_raised(phi, expected.word_factor, phi_step, 0)))
+            normalise_columns(_raised(phi, expected.word_factor, phi_step, 0), overwrite=True))
 
 
 def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,

@@ -49,7 +49,7 @@ from keyplaces.topics.em import (
     normalise_rows,
     rescale_columns,
     run_em,
-    word_counts,
+    word_factor,
 )
 from keyplaces.topics.plsi import random_start
 
@@ -61,6 +61,21 @@ def _with_rows(values: np.ndarray, n_rows: int) -> np.ndarray:
     out = np.zeros((n_rows, values.shape[1]))
     out[: values.shape[0]] = values
     return out
+
+
+def _stacked(top: sp.csr_matrix, bottom: sp.csr_matrix) -> sp.csr_matrix:
+    """CSR [top; bottom] of two CSR matrices with sorted indices and as many columns (sp.vstack's
+    result, without its general-case checks)."""
+    indptr = np.concatenate([top.indptr - top.indptr[0], bottom.indptr[1:] - bottom.indptr[0] + top.nnz])
+    return sp.csr_matrix((np.concatenate([top.data, bottom.data]), np.concatenate([top.indices, bottom.indices]),
+                          indptr), shape=(top.shape[0] + bottom.shape[0], top.shape[1]))
+
+
+def _used_columns(X: sp.csr_matrix) -> np.ndarray:
+    """(n_words,) bool: the columns of X holding an entry."""
+    used = np.zeros(X.shape[1], dtype=bool)
+    used[X.indices[X.indptr[0]:X.indptr[-1]]] = True
+    return used
 
 
 def _rows_from(X: sp.csr_matrix, start: int) -> sp.csr_matrix:
@@ -210,15 +225,14 @@ class IncrementalPLSI(BufferedWindowModel):
         n_words = self.n_words_
         clock = [time.process_time()]
         X_old = with_n_words(self.X_, n_words)
-        phi = np.zeros((n_words, K))
-        phi[: self.p_w_z_.shape[0]] = self.p_w_z_
 
         # Step 1: drop the documents leaving the window and the words only they held.
         n_removed = max(0, X_old.shape[0] + X_batch.shape[0] - self.window)
         X_old = _rows_from(X_old, n_removed)
-        old_words = np.asarray(X_old.getnnz(axis=0)).ravel() > 0
+        old_words = _used_columns(X_old)
+        phi = _with_rows(self.p_w_z_, n_words)
         phi[~old_words] = 0.0
-        phi_old = rescale_columns(phi)
+        phi_old = rescale_columns(phi, overwrite=True)
         clock.append(time.process_time())
 
         # Step 2: fold in the new documents over the old words, p(w_old|z) fixed.
@@ -230,7 +244,7 @@ class IncrementalPLSI(BufferedWindowModel):
         clock.append(time.process_time())
 
         # Step 3: add the new words with p(d_new|z) fixed (equations 9 and 11).
-        new_words = (np.asarray(X_batch.getnnz(axis=0)).ravel() > 0) & ~old_words
+        new_words = _used_columns(X_batch) & ~old_words
         new_word_ids = np.flatnonzero(new_words)
         word_iterations = 0
         if new_word_ids.size:
@@ -246,18 +260,18 @@ class IncrementalPLSI(BufferedWindowModel):
         # posteriors of the previous update's last window E-step (less the leaving documents' share);
         # new docs x old words: step 2's last E-step; new docs x new words: step 3's. Then the
         # M-step, and EM on the whole window.
-        n_dz_old, n_wz_old = self._kept_old_block(self._last_window_e_step, n_removed, old_words)
+        n_dz_old, n_wz = self._kept_old_block(self._last_window_e_step, n_removed, old_words)
         n_dz = np.vstack([n_dz_old, new_block.n_dz])
-        n_wz = n_wz_old + word_counts(new_old_counts.X, new_block)
+        n_wz += np.multiply(new_block.phi, word_factor(new_old_counts.X, new_block), dtype=np.float64)
         if new_word_ids.size:
             n_dz[X_old.shape[0]:] += words_block.n_dz
             n_wz[new_word_ids] += words_block.n_wz
-        X_window = sp.vstack([X_old, X_batch], format="csr")
+        X_window = _stacked(X_old, X_batch)
         window_counts = self._counts(X_window)
         clock.append(time.process_time())
         theta, phi, history, last, window_e_steps = run_em(
-            window_counts, normalise_rows(n_dz), normalise_columns(n_wz), self.window_max_iter, self.window_tol,
-            over_relaxed=self.over_relaxed)
+            window_counts, normalise_rows(n_dz), normalise_columns(n_wz, overwrite=True), self.window_max_iter,
+            self.window_tol, over_relaxed=self.over_relaxed)
         clock.append(time.process_time())
 
         self.X_, self.p_z_d_, self.p_w_z_ = X_window, theta, phi
@@ -276,10 +290,13 @@ class IncrementalPLSI(BufferedWindowModel):
                         ) -> tuple[np.ndarray, np.ndarray]:
         """(n_dz (n_old, K), n_wz (n_words_, K)) of the old documents over the old words, from the
         previous update's last window E-step: its rows of the staying documents, its word counts
-        less those of the n_removed leaving ones, carried through the vocabulary remaps since."""
-        n_wz = kept.expected.n_wz
+        less those of the n_removed leaving ones, carried through the vocabulary remaps since. n_wz
+        is a new array."""
+        expected = kept.expected
+        n_wz = expected.n_wz
         if n_removed:
-            n_wz = n_wz - word_counts(kept.X, kept.expected, 0, n_removed)
+            n_wz = np.multiply(expected.phi, word_factor(kept.X, expected, 0, n_removed), dtype=np.float64)
+            np.subtract(expected.n_wz, n_wz, out=n_wz)
         if kept.gamma is not None:
             n_wz = np.asarray(kept.gamma @ _with_rows(n_wz, kept.gamma.shape[1]))
         if n_wz is kept.expected.n_wz or n_wz.shape[0] != self.n_words_:
