@@ -34,14 +34,15 @@ class LoopClosureConfig(StrictModel):
     floor_sigma_rad: float = Field(0.002, ge=0.0, description="rotation noise added to every loop covariance")
     floor_sigma_m: float = Field(0.01, ge=0.0, description="translation noise added to every loop covariance")
     max_translation_sigma_m: float | None = Field(
-        0.25, gt=0.0,
+        0.1, gt=0.0,
         description="reject a verified pose whose inliers fix its translation only to a larger standard deviation "
                     "(metres, worst direction, from the PnP information with any one inlier left out); None: no "
                     "bound. A loop is meant to give the relative pose to within 0.5 m (the run's test of a true "
-                    "loop, keyplaces.pipeline.LOOP_TRUE_TRANSLATION_M), so 2 sigma must fit in it. Weaker poses "
-                    "come from a far, narrow patch of inliers (sideways translation traded against rotation), or "
-                    "rest on a single near inlier that the loose geometry absorbed; leaving each inlier out in "
-                    "turn exposes the latter")
+                    "loop, keyplaces.pipeline.LOOP_TRUE_TRANSLATION_M), and the accepted loops' errors reach 5 "
+                    "times this sigma (5.1 on the synthetic worlds: systematic depth errors of far points are not "
+                    "in the model), so 5 sigma must fit in it. Weak poses come from a far, narrow patch of inliers "
+                    "(sideways translation traded against rotation), or rest on a single near inlier that the "
+                    "loose geometry absorbed; leaving each inlier out in turn exposes the latter")
 
     # loop factors and consistency
     robust_kernel: Literal["huber", "cauchy"] = Field(

@@ -227,7 +227,11 @@ class LoopVerifier:
     so the pose is honestly uncertain by most of a metre; and the one near point among them that
     RANSAC took in (a mismatch the loose geometry can absorb) then decides the pose alone while
     making the covariance look small. Leaving each inlier out in turn exposes that: a pose must
-    rest on at least two inliers that agree. None: no bound.
+    rest on at least two inliers that agree. None: no bound. The default 0.1 m is five standard
+    deviations inside the 0.5 m a true loop may be off (keyplaces.pipeline.LOOP_TRUE_TRANSLATION_M):
+    on the synthetic worlds the accepted loops' translation errors reached 2.5-5.1 times this sigma
+    (the model leaves out systematic depth errors of far points), and under the former 0.25 m two
+    loops 0.53 and 0.54 m off (sigma 0.22 and 0.11 m) were accepted.
     """
 
     def __init__(self, min_inliers: int = 30, ratio: float = 0.8, mutual_check: bool = True,
@@ -236,7 +240,7 @@ class LoopVerifier:
                  disparity_sigma_px: float = 0.5, depth_sigma_rel: float = 0.01,
                  covariance_inflation: float = 1.0, floor_sigma_rad: float = 0.002,
                  floor_sigma_m: float = 0.01, max_condition: float = 1e12,
-                 max_translation_sigma_m: float | None = 0.25):
+                 max_translation_sigma_m: float | None = 0.1):
         if min_inliers < 4:
             raise ValueError(f"min_inliers={min_inliers}: PnP needs at least 4")
         if not 0 < ratio <= 1:
