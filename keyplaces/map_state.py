@@ -19,7 +19,7 @@ import numpy as np
 import keyplaces
 from keyplaces.config import config_from_dict
 from keyplaces.errors import ConfigError, KeyplacesError, StateFileError
-from keyplaces.loopclosure.persistence import (keyframe_data_from_state, keyframe_data_state_arrays,
+from keyplaces.loopclosure.persistence import (DESCRIPTOR_DTYPES, keyframe_data_from_state, keyframe_data_state_arrays,
                                                loop_closer_state_arrays, pose_graph_state_arrays, restore_loop_closer,
                                                restore_pose_graph, restore_sparse_graph, sparse_graph_state_arrays)
 from keyplaces.loopclosure.verification import KeyframeData
@@ -27,7 +27,7 @@ from keyplaces.places.discovery import WindowSnapshot
 from keyplaces.places.persistence import discovery_state_arrays, restore_discovery
 from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
 from keyplaces.slam.types import STATUSES
-from keyplaces.state import StateArrays, prefixed, read_state, write_state
+from keyplaces.state import StateArrays, pack_ragged, prefixed, read_state, write_state
 from keyplaces.topics.persistence import restore_topic_model, topic_model_state_arrays
 from keyplaces.types import Calibration
 from keyplaces.vocab.persistence import load_vocabulary, save_vocabulary
@@ -103,6 +103,7 @@ def mapping_system_state(system) -> tuple[dict, dict[str, np.ndarray]]:
         "window_keyframes": np.array(list(system._keyframe_data), np.int64),
         "keyframe_data_aliases": np.array(aliases, np.int64),
     }))
+    arrays.update(prefixed("system/", _queued_descriptor_arrays(system._queued_descriptors)))
     for i, snap in enumerate(system.snapshots_):
         arrays.update(prefixed(f"system/snapshot{i}_", {"doc_ids": snap.doc_ids, "p_z_d": snap.p_z_d,
                                                         "classes": snap.classes}))
@@ -189,6 +190,10 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
         raise arrays.error("keyframe data of the topic window is missing")
     system._keyframe_data = {kf: table[kf] for kf in window}
 
+    system._queued_descriptors = _queued_descriptors_from_state(sys_arrays)
+    if set(system._queued_descriptors) != set(system.topic_model.pending_doc_ids.tolist()):
+        raise arrays.error("the descriptors of the topic model's queued documents do not match its queue")
+
     frames = sys_arrays.get("frame", np.int64, (None,))
     keyframes = sys_arrays.get("frame_keyframe", np.int64, (len(frames),))
     statuses = sys_arrays.get("frame_status", np.int64, (len(frames),))
@@ -224,3 +229,25 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
     system._finished = bool(meta["finished"])
     system.graph_lag_keyframes = int(meta["graph_lag_keyframes"])
     system.snapshot_windows = int(meta["snapshot_windows"])
+
+
+def _queued_descriptor_arrays(queued: dict[int, tuple[np.ndarray, int]]) -> dict[str, np.ndarray]:
+    """Arrays of MappingSystem._queued_descriptors: frame id -> (descriptors, vocabulary version)."""
+    dtypes = {d.dtype for d, _ in queued.values()}
+    if len(dtypes) > 1:
+        raise ValueError("queued documents with mixed descriptor dtypes cannot be saved")
+    dtype = dtypes.pop() if dtypes else np.uint8
+    dim = next(iter(queued.values()))[0].shape[1] if queued else 32
+    arrays = {"queued_frame": np.array(list(queued), np.int64),
+              "queued_version": np.array([v for _, v in queued.values()], np.int64)}
+    arrays.update(pack_ragged("queued_descriptors", [d for d, _ in queued.values()], dtype, (dim,)))
+    return arrays
+
+
+def _queued_descriptors_from_state(arrays: StateArrays) -> dict[int, tuple[np.ndarray, int]]:
+    frames = arrays.get("queued_frame", np.int64, (None,))
+    versions = arrays.get("queued_version", np.int64, (len(frames),))
+    descriptors = arrays.ragged("queued_descriptors", DESCRIPTOR_DTYPES, (None,))
+    if len(descriptors) != len(frames):
+        raise arrays.error(f"{len(descriptors)} queued descriptor arrays for {len(frames)} queued frames")
+    return {int(f): (d.copy(), int(v)) for f, d, v in zip(frames.tolist(), descriptors, versions.tolist())}

@@ -98,6 +98,8 @@ class MappingSystem:
         self.vocabulary_updates_: list[dict] = []
         self._n_topic_updates = 0
         self._keyframe_data: dict[int, KeyframeData] = {}
+        # frame id -> (descriptors, vocabulary version that indexed them) of the topic model's queued documents
+        self._queued_descriptors: dict[int, tuple[np.ndarray, int]] = {}
         self._finished = False
         self.config: KeyplacesConfig | None = None  # set by build_mapping_system; saved with the map
 
@@ -122,10 +124,11 @@ class MappingSystem:
             self._remember_keyframe(odometry)
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(odometry.ended_tracks)
+            indexed_by = self.vocabulary.version  # an update the frame triggers maps its bag by Γ
             bag, update = self.vocabulary.index_frame(odometry.descriptors)
         if update is not None:
             self._apply_vocabulary_update(update)
-        self._add_document(bag, odometry.index)
+        self._add_document(bag, odometry.index, odometry.descriptors, indexed_by)
         with self.timer.stage("loopclosure"):
             self._extend_graph(final=False)
         return odometry
@@ -136,8 +139,11 @@ class MappingSystem:
             return
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(self.front_end.finish())
+        with self.timer.stage("vocabulary"):
+            self._requantise_queued_documents()
         with self.timer.stage("topics"):
             self.topic_model.flush()
+        self._queued_descriptors.clear()
         new = self._after_topic_update()
         with self.timer.stage("places"):
             new += self.discovery.finish()
@@ -166,12 +172,37 @@ class MappingSystem:
         self.vocabulary_updates_.append({"version": update.version, "words_before": update.n_words_old,
                                          "words_after": update.n_words_new})
 
-    def _add_document(self, bag: sp.csr_matrix, frame_index: int) -> None:
+    def _add_document(self, bag: sp.csr_matrix, frame_index: int, descriptors: np.ndarray, indexed_by: int) -> None:
+        """Queue the frame's bag in the topic model. The documents of an update are quantised by the
+        vocabulary current when the update starts: queued frames indexed before a vocabulary update
+        are indexed again (their descriptors wait with them). Γ maps old word ids to new ones, but it
+        cannot give a feature a word the vocabulary did not have when the feature was indexed: while
+        the first window fills, the vocabulary grows from tens of words to thousands, and its early
+        frames' bags would otherwise look unlike later views of the same place."""
+        model = self.topic_model
+        self._queued_descriptors[frame_index] = (descriptors, indexed_by)
+        if model.documents_due == 1:
+            with self.timer.stage("vocabulary"):
+                self._requantise_queued_documents()
         with self.timer.stage("topics"):
-            self.topic_model.partial_fit(bag, [frame_index])
+            model.partial_fit(bag, [frame_index])
+        if model.n_pending == 0:
+            self._queued_descriptors.clear()
         for keyplace in self._after_topic_update():
             with self.timer.stage("loopclosure"):
                 self._add_keyplace(keyplace)
+
+    def _requantise_queued_documents(self) -> None:
+        """Index again the topic model's queued documents that an older vocabulary version indexed."""
+        version = self.vocabulary.version
+        queued = self.topic_model.pending_doc_ids.tolist()
+        stale = [i for i, frame in enumerate(queued) if self._queued_descriptors[frame][1] != version]
+        if not stale:
+            return
+        bags = [self.vocabulary.bag_of_words(self._queued_descriptors[queued[i]][0]) for i in stale]
+        self.topic_model.replace_pending(stale, sp.vstack(bags, format="csr"))
+        for i in stale:
+            self._queued_descriptors[queued[i]] = (self._queued_descriptors[queued[i]][0], version)
 
     def _after_topic_update(self) -> list[KeyPlace]:
         """Key-places selected by the windows the topic model completed since the last call."""

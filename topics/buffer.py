@@ -31,6 +31,34 @@ class BufferedWindowModel:
     def n_pending(self) -> int:
         return sum(block.shape[0] for block in self._pending)
 
+    @property
+    def documents_due(self) -> int:
+        """How many more documents start the next update."""
+        return self._due() - self.n_pending
+
+    @property
+    def pending_doc_ids(self) -> np.ndarray:
+        """(n_pending,) int64 frame ids of the documents queued for the next update, oldest first."""
+        return np.concatenate(self._pending_ids) if self._pending_ids else np.zeros(0, np.int64)
+
+    def replace_pending(self, positions, X) -> None:
+        """Replace the counts of the queued documents at `positions` ((m,) int, 0 = the oldest queued)
+        by the rows of X (m, n_words): the same documents re-quantised by a newer vocabulary, say."""
+        positions = np.asarray(positions, dtype=np.int64).ravel()
+        X = as_counts(X, f"{type(self).__name__}.replace_pending documents")
+        if X.shape[0] != positions.size:
+            raise TopicInputError(f"replace_pending: {X.shape[0]} documents for {positions.size} positions")
+        if positions.size and (positions.min() < 0 or positions.max() >= self.n_pending):
+            raise TopicInputError(f"replace_pending: positions outside the {self.n_pending} queued documents")
+        if not positions.size:
+            return
+        self.n_words_ = max(self.n_words_, X.shape[1])
+        rows = list(sp.vstack([with_n_words(block, self.n_words_) for block in self._pending], format="csr"))
+        for position, row in zip(positions.tolist(), with_n_words(X, self.n_words_)):
+            rows[position] = row
+        self._pending = [sp.vstack(rows, format="csr")]
+        self._pending_ids = [self.pending_doc_ids]
+
     def partial_fit(self, X_new, doc_ids=None):
         """Queue documents and run every update that is due.
 
