@@ -7,7 +7,9 @@
    triggers a vocabulary update, Γ is carried into the topic model and the key-place map
    re-indexes its stored keyframes;
 3. the bag is a document for IpLSI; when a fold-in completes, clustering the window's p(z|d)
-   may select key-places;
+   may select key-places. The documents wait for their update with their descriptors (up to the
+   first window's 500 frames), and those a vocabulary update made stale are indexed again when the
+   update starts (`_add_document`);
 4. keyframes enter the pose graph once they leave the bundle-adjustment window (their relative
    pose is final then); each new key-place becomes a map entry whose representative keyframe is
    matched against earlier key-places, and verified loops become pose-graph factors.
@@ -139,7 +141,6 @@ class MappingSystem:
             return
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(self.front_end.finish())
-        with self.timer.stage("vocabulary"):
             self._requantise_queued_documents()
         with self.timer.stage("topics"):
             self.topic_model.flush()
