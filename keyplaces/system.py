@@ -202,8 +202,6 @@ class MappingSystem:
             return
         bags = [self.vocabulary.bag_of_words(self._queued_descriptors[queued[i]][0]) for i in stale]
         self.topic_model.replace_pending(stale, sp.vstack(bags, format="csr"))
-        for i in stale:
-            self._queued_descriptors[queued[i]] = (self._queued_descriptors[queued[i]][0], version)
 
     def _after_topic_update(self) -> list[KeyPlace]:
         """Key-places selected by the windows the topic model completed since the last call."""

@@ -225,21 +225,14 @@ def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndar
                           doc_factor=r_phi, word_factor=r_theta)
 
 
-def word_factor(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
-    """(n_words, K) R[start:stop].T @ theta[start:stop] in the products' precision: the documents
-    start:stop's share of `expected.word_factor`, from an E-step `expected` that ran on X (its ratio
-    and theta), no new E-step."""
+def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
+    ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
     stop = X.shape[0] if stop is None else stop
     first, last = X.indptr[start], X.indptr[stop]
     R = sp.csr_matrix((expected.ratio[first:last], X.indices[first:last], X.indptr[start:stop + 1] - first),
                       shape=(stop - start, X.shape[1]))
-    return R.T @ expected.theta[start:stop]
-
-
-def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
-    """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
-    ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
-    return expected.phi * word_factor(X, expected, start, stop)
+    return expected.phi * (R.T @ expected.theta[start:stop])
 
 
 def _flush_tiny(probabilities: np.ndarray) -> np.ndarray:

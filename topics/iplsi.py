@@ -49,7 +49,7 @@ from keyplaces.topics.em import (
     normalise_rows,
     rescale_columns,
     run_em,
-    word_factor,
+    word_counts,
 )
 from keyplaces.topics.plsi import random_start
 
@@ -262,7 +262,7 @@ class IncrementalPLSI(BufferedWindowModel):
         # M-step, and EM on the whole window.
         n_dz_old, n_wz = self._kept_old_block(self._last_window_e_step, n_removed, old_words)
         n_dz = np.vstack([n_dz_old, new_block.n_dz])
-        n_wz += np.multiply(new_block.phi, word_factor(new_old_counts.X, new_block), dtype=np.float64)
+        n_wz += word_counts(new_old_counts.X, new_block)
         if new_word_ids.size:
             n_dz[X_old.shape[0]:] += words_block.n_dz
             n_wz[new_word_ids] += words_block.n_wz
@@ -295,7 +295,7 @@ class IncrementalPLSI(BufferedWindowModel):
         expected = kept.expected
         n_wz = expected.n_wz
         if n_removed:
-            n_wz = np.multiply(expected.phi, word_factor(kept.X, expected, 0, n_removed), dtype=np.float64)
+            n_wz = word_counts(kept.X, expected, 0, n_removed)
             np.subtract(expected.n_wz, n_wz, out=n_wz)
         if kept.gamma is not None:
             n_wz = np.asarray(kept.gamma @ _with_rows(n_wz, kept.gamma.shape[1]))
