@@ -254,6 +254,8 @@ def evaluate_against_ground_truth(seq: Sequence, system: MappingSystem, odometry
         out["segmentation"] = segmentation_scores(labels, seq.gt_place_labels)
         if seq.gt_view_labels is not None:
             out["segmentation_in_view"] = segmentation_scores(labels, seq.gt_view_labels)
+            # What a segmentation that follows the view exactly scores against the area the camera is in.
+            out["segmentation_view_bound"] = segmentation_scores(seq.gt_view_labels, seq.gt_place_labels)
     return out
 
 

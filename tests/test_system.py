@@ -47,6 +47,15 @@ def test_loops_are_true_and_reduce_drift(small_run):
         assert len((out / name).read_text().splitlines()) == n
 
 
+def test_segmentation_is_scored_against_both_label_sets_and_their_bound(small_run):
+    _, summary = small_run
+    gt = summary["ground_truth"]
+    for key in ("segmentation", "segmentation_in_view", "segmentation_view_bound"):
+        assert gt[key]["frames"] == summary["frames"] and -1 <= gt[key]["ari"] <= 1, key
+    # the camera sees each area before it enters it, so the view labels are not the position labels
+    assert 0.3 < gt["segmentation_view_bound"]["ari"] < 1.0
+
+
 def test_results_folder_has_every_file(small_run):
     out, _ = small_run
     for name in ("config.yaml", "summary.json", "trajectory.tum", "graph.g2o", "map.ply", "keyplaces.png",
