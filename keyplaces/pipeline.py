@@ -156,6 +156,7 @@ class Pipeline:
         keyplace_rows = self._keyplace_rows(optimised)
         write_json(out / "keyplaces.json", {"key_places": keyplace_rows})
         write_json(out / "loops.json", {"candidates": [c.to_json() for c in system.loops]})
+        self._write_frame_places(out / "frame_places.csv")
         self._write_map(out / "map.ply")
         self._write_figures()
         self.summary.update({
@@ -196,6 +197,16 @@ class Pipeline:
                 "T_w_c": optimised[rep].tolist(), "topic_signature": kp.topic_signature.tolist(),
             })
         return rows
+
+    def _write_frame_places(self, path: Path) -> None:
+        """Per frame: its key-place (the class that held it) and that key-place's place group; -1 for both
+        where no key-place's class reached the frame (DBSCAN noise)."""
+        frames = np.arange(len(self.sequence))
+        key_places = self.system.discovery.frame_labels(frames)
+        groups = self.system.frame_place_labels(frames)
+        lines = ["frame,timestamp,key_place,place_group"]
+        lines += [f"{f},{t:.6f},{k},{g}" for f, t, k, g in zip(frames, self.sequence.timestamps, key_places, groups)]
+        atomic_write_text(path, "\n".join(lines) + "\n")
 
     def _write_map(self, path: Path) -> None:
         """The key-places' landmarks in the world frame, coloured by key-place."""

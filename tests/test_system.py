@@ -4,8 +4,11 @@ import json
 
 import numpy as np
 import pytest
+from sklearn.metrics import adjusted_rand_score
 
 from keyplaces.config import load_config
+from keyplaces.datasets.synthetic.config import SyntheticConfig
+from keyplaces.datasets.synthetic.sequence import SyntheticSequence
 from keyplaces.pipeline import Pipeline
 
 SMALL_WORLD = {
@@ -54,6 +57,22 @@ def test_segmentation_is_scored_against_both_label_sets_and_their_bound(small_ru
         assert gt[key]["frames"] == summary["frames"] and -1 <= gt[key]["ari"] <= 1, key
     # the camera sees each area before it enters it, so the view labels are not the position labels
     assert 0.3 < gt["segmentation_view_bound"]["ari"] < 1.0
+
+
+def test_frame_places_csv_holds_the_labels_the_segmentation_was_scored_on(small_run):
+    out, summary = small_run
+    table = np.loadtxt(out / "frame_places.csv", delimiter=",", skiprows=1)
+    assert table.shape == (summary["frames"], 4)
+    np.testing.assert_array_equal(table[:, 0], np.arange(summary["frames"]))
+    rows = json.loads((out / "keyplaces.json").read_text())["key_places"]
+    group_of = {r["id"]: r["place_group"] for r in rows}
+    key_place, group = table[:, 2].astype(int), table[:, 3].astype(int)
+    assert np.all((key_place == -1) == (group == -1))
+    assert all(group_of[k] == g for k, g in zip(key_place, group) if k >= 0)
+    for r in rows:  # a key-place's representative frame is one of its class's frames
+        assert key_place[r["representative_frame"]] == r["id"]
+    labels = SyntheticSequence(SyntheticConfig(**SMALL_WORLD["synthetic"])).gt_place_labels
+    assert summary["ground_truth"]["segmentation"]["ari"] == pytest.approx(adjusted_rand_score(labels, group))
 
 
 def test_results_folder_has_every_file(small_run):
