@@ -66,7 +66,8 @@ _FOLD_IN_MAX_STEP = 4.0
 @dataclass
 class ExpectedCounts:
     """Expected counts of one E-step. n_dz: (n_docs, K) float64; n_wz: (n_words, K) float64 ((0, K)
-    when the E-step skipped the words); log_likelihood: sum f(d,w) log q(d,w) under the parameters
+    when the E-step skipped the words, None until `with_word_counts` when it formed only their
+    factor); log_likelihood: sum f(d,w) log q(d,w) under the parameters
     the E-step was run with. ratio: (nnz,) f(d,w) / q(d,w) on X's entries, theta: (n_docs, K) and
     phi: (n_words, K) those parameters (theta in the products' precision), kept so that the word
     counts of any rows can be formed later without another E-step (`word_counts`). doc_factor:
@@ -74,7 +75,7 @@ class ExpectedCounts:
     products' precision: EM's multiplicative factors, n_dz = theta * doc_factor, n_wz = phi * word_factor."""
 
     n_dz: np.ndarray
-    n_wz: np.ndarray
+    n_wz: np.ndarray | None
     log_likelihood: float
     ratio: np.ndarray | None = None
     theta: np.ndarray | None = None
@@ -143,8 +144,11 @@ def _q_floor(dtype: np.dtype) -> float:
 
 
 def _log_likelihood(weights: np.ndarray, q: np.ndarray) -> float:
-    """sum weights * log(q), the logarithms and the sum in float64 whatever q's precision."""
-    return float(np.dot(weights, np.log(q, dtype=np.float64)))
+    """sum weights * log(q): the logarithms and products in q's precision (float32 ones are
+    accurate to ~1e-7 relative, i.e. ~1e-6 nats per entry), the sum in float64."""
+    terms = np.log(q)
+    np.multiply(terms, weights, out=terms)
+    return float(terms.sum(dtype=np.float64))
 
 
 def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray,
@@ -199,30 +203,38 @@ def _vectorised(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weight
 
 
 def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndarray,
-           need_words: bool = True, weights: np.ndarray | None = None) -> ExpectedCounts:
+           need_words: bool = True, weights: np.ndarray | None = None, need_word_counts: bool = True
+           ) -> ExpectedCounts:
     """Expected counts n(d,z), n(w,z) of counts.X under theta (n_docs, K), phi (n_words, K).
 
     weights: (nnz,) float64 counts to use in place of X.data, entry for entry (a zero leaves that
     entry out, as IpLSI's step 4 does for the block it estimates separately); None = X.data.
+    need_word_counts False (with need_words): only the word factor R.T @ theta, n_wz left None
+    until `with_word_counts` forms it (an over-relaxed M-step needs only the factor).
     """
     if not isinstance(counts, SparseCounts):
         counts = SparseCounts(counts)
-    X = counts.X
     weights_c = counts.data if weights is None else counts.cast(weights)
-    weights = X.data if weights is None else weights
     kernel = _row_loop if counts.use_row_loop else _vectorised
     theta_c = counts.cast(theta)
     q, ratio, r_phi = kernel(counts, theta_c, counts.cast(phi), weights_c)
-    log_likelihood = _log_likelihood(weights, q)
+    log_likelihood = _log_likelihood(weights_c, q)
     n_dz = theta * r_phi
     if need_words:
         r_theta = counts.ratio_matrix(ratio).T @ theta_c
-        n_wz = phi * r_theta
+        n_wz = phi * r_theta if need_word_counts else None
     else:
         r_theta = None
         n_wz = np.zeros((0, theta.shape[1]))
     return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood, ratio=ratio, theta=theta_c, phi=phi,
                           doc_factor=r_phi, word_factor=r_theta)
+
+
+def with_word_counts(expected: ExpectedCounts) -> ExpectedCounts:
+    """`expected` with n_wz = phi * word_factor formed if the E-step left it out (in place)."""
+    if expected.n_wz is None:
+        expected.n_wz = expected.phi * expected.word_factor
+    return expected
 
 
 def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop: int | None = None) -> np.ndarray:
@@ -313,7 +325,7 @@ def _m_step(theta: np.ndarray, phi: np.ndarray, expected: ExpectedCounts, steps:
     phi[w,z] (R.T @ theta)[w,z]^phi's, normalised (exponent 1 is EM's own step: the normalisation
     absorbs n(d) and n(z))."""
     if steps is None:
-        return normalise_rows(expected.n_dz), normalise_columns(expected.n_wz)
+        return normalise_rows(expected.n_dz), normalise_columns(with_word_counts(expected).n_wz)
     theta_step, phi_step = steps
     return (normalise_rows(_raised(theta, expected.doc_factor, theta_step, 1)),
             normalise_columns(_raised(phi, expected.word_factor, phi_step, 0), overwrite=True))
@@ -345,12 +357,12 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
         return _run_plain_em(counts_x, theta, phi, max_iter, tol, fix_phi)
     if fix_phi:
         return _run_em_fixed_phi(counts_x, theta, phi, max_iter, tol)
-    expected = e_step(counts_x, theta, phi)
+    expected = e_step(counts_x, theta, phi, need_word_counts=False)
     history = [expected.log_likelihood]
     n_e_steps, steps = 1, (_FIRST_THETA_STEP, _FIRST_PHI_STEP)
     while n_e_steps < max_iter and not converged(history, tol):
         theta_try, phi_try = _m_step(theta, phi, expected, steps)
-        trial = e_step(counts_x, theta_try, phi_try)
+        trial = e_step(counts_x, theta_try, phi_try, need_word_counts=False)
         n_e_steps += 1
         if trial.log_likelihood >= history[-1]:
             theta, phi, expected = theta_try, phi_try, trial
@@ -360,7 +372,7 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
             steps = None
         else:
             break
-    theta, phi = _m_step(theta, phi, expected, None)
+    theta, phi = _m_step(theta, phi, with_word_counts(expected), None)
     return EMRun(theta, phi, history, expected, n_e_steps)
 
 
@@ -400,7 +412,7 @@ def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarra
         theta_c = counts_x.cast(theta)
         q, ratio, r_phi = _row_loop(counts_x, theta_c, phi_c, counts_x.data, gathered)
         counts = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])),
-                                log_likelihood=_log_likelihood(X.data, q), ratio=ratio, theta=theta_c, phi=phi)
+                                log_likelihood=_log_likelihood(counts_x.data, q), ratio=ratio, theta=theta_c, phi=phi)
         history.append(counts.log_likelihood)
         theta = normalise_rows(counts.n_dz)
         if converged(history, tol):
@@ -409,12 +421,14 @@ def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarra
 
 
 def _doc_log_likelihoods(counts: SparseCounts, weights: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(n_docs,) float64 sum_w f(d,w) log q(d,w) of each document (0 for an empty one)."""
-    terms = weights * np.log(q, dtype=np.float64)
+    """(n_docs,) float64 sum_w f(d,w) log q(d,w) of each document (0 for an empty one); weights
+    and q in one precision, the logarithms and products in it as in `_log_likelihood`."""
+    terms = np.log(q)
+    np.multiply(terms, weights, out=terms)
     out = np.zeros(counts.X.shape[0])
     nonempty = counts.row_lengths > 0
     if terms.size:
-        out[nonempty] = np.add.reduceat(terms, counts.X.indptr[:-1][nonempty])
+        out[nonempty] = np.add.reduceat(terms, counts.X.indptr[:-1][nonempty], dtype=np.float64)
     return out
 
 
@@ -437,7 +451,7 @@ def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray
             q, ratio, r_phi = _row_loop(counts_x, theta_c, phi_c, counts_x.data, gathered)
         else:
             q, ratio, r_phi = _vectorised(counts_x, theta_c, phi_c, counts_x.data)
-        return theta_c, q, ratio, r_phi, _doc_log_likelihoods(counts_x, X.data, q)
+        return theta_c, q, ratio, r_phi, _doc_log_likelihoods(counts_x, counts_x.data, q)
 
     theta = theta.copy()
     theta_c, q, ratio, r_phi, doc_ll = kernel(theta)
