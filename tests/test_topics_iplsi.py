@@ -384,3 +384,52 @@ def test_a_turned_down_over_relaxed_step_falls_back_to_the_plain_em_step(monkeyp
     np.testing.assert_allclose(wild.history, plain.history, rtol=1e-13)
     np.testing.assert_allclose(wild.theta, plain.theta, rtol=1e-10, atol=1e-300)
     np.testing.assert_allclose(wild.phi, plain.phi, rtol=1e-10, atol=1e-300)
+
+
+def test_e_step_of_words_no_topic_of_their_document_explains():
+    """q(d, w) = 0 (the document's topics give the word no mass): the row loop floors those entries
+    after its pass and agrees with the vectorised path, which floors every entry; the entries
+    contribute no counts."""
+    from keyplaces.topics.em import SparseCounts, e_step
+
+    X = planted_corpus(60, 300, 4, doc_length=80, seed=2).X
+    rng = np.random.default_rng(1)
+    theta, phi = rng.dirichlet(np.ones(4), size=60), rng.dirichlet(np.ones(300), size=4).T
+    theta[:20, 0] = 0.0  # documents 0-19 without topic 0 ...
+    phi[:30, 1:] = 0.0  # ... and words 0-29 in topic 0 only
+    theta /= theta.sum(axis=1, keepdims=True)
+    phi /= phi.sum(axis=0)
+    unexplained = np.asarray(X[:20, :30].sum(axis=1)).ravel()
+    assert unexplained.sum() > 0
+    expected_totals = np.asarray(X.sum(axis=1)).ravel()
+    expected_totals[:20] -= unexplained
+    for dtype, rtol in ((np.float64, 1e-12), (np.float32, 1e-5)):
+        loop = SparseCounts(X, dtype)
+        vectorised = SparseCounts(X, dtype)
+        vectorised.use_row_loop, vectorised.rows = False, np.repeat(np.arange(60), np.diff(X.indptr))
+        assert loop.use_row_loop
+        got, reference = e_step(loop, theta, phi), e_step(vectorised, theta, phi)
+        assert np.all(np.isfinite(got.n_dz)) and np.all(np.isfinite(got.n_wz))
+        np.testing.assert_allclose(got.n_dz, reference.n_dz, rtol=rtol, atol=1e-12)
+        np.testing.assert_allclose(got.n_wz, reference.n_wz, rtol=rtol, atol=1e-12)
+        np.testing.assert_allclose(got.n_dz.sum(axis=1), expected_totals, rtol=rtol)
+        assert got.log_likelihood == pytest.approx(reference.log_likelihood, rel=rtol)
+
+
+def test_fold_in_with_phi_fixed_stops_each_document_at_the_em_optimum():
+    """Over-relaxed fixed-phi EM (IpLSI's step 2) runs each document until its own log-likelihood
+    settles: it reaches plain EM's fixed point (run 1,124 iterations to convergence) in far fewer
+    E-steps. Measured: 133 E-steps and 3e-5 in float64, 28 and 7e-4 in float32, where rounding
+    turns the plain step down first."""
+    from keyplaces.topics import em
+
+    corpus = planted_corpus(40, 400, 5, doc_length=150, seed=8)
+    start = em.normalise_rows(np.zeros((40, 5)))
+    reference = em.run_em(corpus.X, start, corpus.p_w_z, 3000, 1e-14, fix_phi=True)
+    for dtype, atol in ((np.float64, 1e-4), (np.float32, 2e-3)):
+        relaxed = em.run_em(em.SparseCounts(corpus.X, dtype), start, corpus.p_w_z, 200, 1e-10, fix_phi=True,
+                            over_relaxed=True)
+        assert relaxed.n_e_steps < 200 and len(relaxed.history) == relaxed.n_e_steps
+        assert np.all(np.diff(relaxed.history) >= 0.0)
+        np.testing.assert_allclose(relaxed.theta, reference.theta, atol=atol)
+        assert relaxed.history[-1] == pytest.approx(reference.history[-1], abs=0.05)

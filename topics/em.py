@@ -15,7 +15,12 @@ equations (9) and (11) of the paper by passing p(d|z) and p(z|w) in the roles of
 The E-step walks the documents: for document d it gathers the rows of phi of d's words once,
 P_d = phi[words(d)] (n_d, K), and uses that block for both q(d, .) = P_d @ theta[d] and
 (R @ phi)[d] = r_d @ P_d, two BLAS matrix-vector products on a block that stays in cache. R.T @ theta
-is scipy's CSC product on R's transposed view (no transpose is built).
+is scipy's CSC product on R's transposed view (no transpose is built). The fold-in of new
+documents with phi fixed (IpLSI's step 2) runs each document's whole EM on its gathered block
+(`_fold_in_document`). Where the time goes at K=50, 10,000 words, a 500-document window of ~940
+distinct words each (benchmarks/topics.py, one core, loaded machine): a window E-step ~16 ms, of
+which the gathers ~4.3 (numpy's take copies a 200-byte row in ~9 ns), the two products ~4.5,
+R.T @ theta ~4.1 (scipy's loop, ~8.7 ns per entry, linear in K).
 
 Over-relaxed EM (`run_em(over_relaxed=True)`, IpLSI's default): EM's M-step sets theta[d,z]
 proportional to theta[d,z] (R @ phi)[d,z] and phi[w,z] to phi[w,z] (R.T @ theta)[w,z]; raising
@@ -26,8 +31,9 @@ history never decreases and the extra cost is an E-step per turned-down step.
 Precision: a SparseCounts carries the dtype its products run in (float64 by default; the models use
 float32, which halves the memory traffic of the gathers and sparse products that bound an E-step).
 The parameters, the expected counts the E-step returns and the M-step's normalisation stay float64,
-and the log-likelihood is summed in float64, so rounding in float32 products perturbs each q(d,w)
-by ~1e-7 relative and the log-likelihood by ~1e-11 relative, far below EM's increments.
+and the log-likelihood is summed in float64 (its logarithms taken in the products' precision), so
+rounding in float32 products perturbs each q(d,w) by ~1e-7 relative and the window's
+log-likelihood by ~0.02 nats in ~6e6 (measured), far below EM's increments.
 """
 
 from __future__ import annotations
@@ -157,17 +163,32 @@ def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights:
 
     theta, phi, weights in counts.dtype, as are the results. gathered: (nnz, K) phi[X.indices]
     when phi is fixed across calls (cached by the caller), else None and each document's rows of
-    phi are gathered into a scratch block.
+    phi are gathered into a scratch block. q is floored at `_q_floor` only in the documents that
+    need it, after the fact: a check over all of q costs less than a floor per document.
     """
     X = counts.X
     q = np.empty(X.nnz, counts.dtype)
     ratio = np.empty(X.nnz, counts.dtype)
     r_phi = np.zeros((X.shape[0], theta.shape[1]), counts.dtype)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a q of 0 is redone below
+        _documents_e_step(counts, theta, phi, weights, gathered, counts.nonempty_rows, None, q, ratio, r_phi)
+    q_floor = _q_floor(counts.dtype)
+    if q.size and q.min() < q_floor:  # rare: no q(d, w) of benchmarks/topics.py's streams is
+        below = np.flatnonzero(q < q_floor)
+        docs = np.unique(np.searchsorted(X.indptr, below, side="right") - 1).tolist()
+        _documents_e_step(counts, theta, phi, weights, gathered, docs, q_floor, q, ratio, r_phi)
+    return q, ratio, r_phi
+
+
+def _documents_e_step(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray,
+                      gathered: np.ndarray | None, docs: list[int], q_floor: float | None,
+                      q: np.ndarray, ratio: np.ndarray, r_phi: np.ndarray) -> None:
+    """`_row_loop`'s loop: q, ratio and R @ phi of the documents `docs` written into the three
+    arrays, q floored at q_floor unless it is None."""
     buffer = counts.block_buffer(theta.shape[1]) if gathered is None else None
     bounds, row_words = counts.bounds, counts.row_words
     take, dot, maximum, divide = phi.take, np.dot, np.maximum, np.divide
-    q_floor = _q_floor(counts.dtype)
-    for d in counts.nonempty_rows:
+    for d in docs:
         start, stop = bounds[d], bounds[d + 1]
         if gathered is None:
             block = buffer[: stop - start]
@@ -177,10 +198,10 @@ def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights:
         q_d = q[start:stop]
         r_d = ratio[start:stop]
         dot(block, theta[d], out=q_d)
-        maximum(q_d, q_floor, out=q_d)
+        if q_floor is not None:
+            maximum(q_d, q_floor, out=q_d)
         divide(weights[start:stop], q_d, out=r_d)
         dot(r_d, block, out=r_phi[d])
-    return q, ratio, r_phi
 
 
 def _pairwise_dot(theta: np.ndarray, phi: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -350,7 +371,8 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
     from the last kept E-step.
 
     With fix_phi only theta is updated (the fold-in of new documents, step 2 of IpLSI): the
-    documents are then independent and each keeps or turns down its own step (`_run_em_fixed_phi`).
+    documents are then independent and each keeps or turns down its own step, and stops on its own
+    log-likelihood (`_run_em_fixed_phi`).
     """
     counts_x = X if isinstance(X, SparseCounts) else SparseCounts(X)
     if not over_relaxed:
@@ -432,48 +454,153 @@ def _doc_log_likelihoods(counts: SparseCounts, weights: np.ndarray, q: np.ndarra
     return out
 
 
+def _document_converged(previous: float, current: float, tol: float) -> bool:
+    """A document's stopping rule: its log-likelihood changed by at most tol relative (`converged`)."""
+    return abs(current - previous) <= tol * max(abs(current), 1.0)
+
+
 def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
                       ) -> EMRun:
     """run_em(fix_phi=True). With phi fixed each document is its own EM problem: each takes its own
     over-relaxed step theta[d] * (R @ phi)[d]^step (step from _FOLD_IN_FIRST_STEP, times
     _FOLD_IN_STEP_GROWTH after each kept step, at most _FOLD_IN_MAX_STEP) and keeps it only if its
     own log-likelihood did not decrease; a document that turns its step down stays where it was
-    and takes the plain EM step next. The history is the sum over documents, non-decreasing.
-    phi's rows of X's words are gathered once for all iterations when they fit in
-    `_MAX_CACHED_ENTRIES`."""
+    and takes the plain EM step next. A document stops after max_iter E-steps, when a kept step
+    changed its log-likelihood by at most tol relative, or when its plain step is turned down
+    (float32 rounding at convergence). history[i]: the sum over documents of each one's
+    log-likelihood after i + 1 E-steps (its last one once it stopped), non-decreasing.
+
+    Long documents (the row loop's path) are run one at a time, their rows of phi gathered once
+    and in cache for all their E-steps (`_fold_in_document`); short ones all together."""
+    if counts_x.use_row_loop:
+        theta, theta_c, ratio, r_phi, doc_histories = _fold_in_documents(counts_x, theta, counts_x.cast(phi),
+                                                                          max_iter, tol)
+    else:
+        theta, theta_c, ratio, r_phi, doc_histories = _fold_in_short_documents(counts_x, theta, phi, max_iter, tol)
+    history = doc_histories.sum(axis=1).tolist()
+    expected = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])), log_likelihood=history[-1],
+                              ratio=ratio, theta=theta_c, phi=phi, doc_factor=r_phi)
+    return EMRun(normalise_rows(expected.n_dz), phi, history, expected, len(history))
+
+
+def _fold_in_documents(counts_x: SparseCounts, theta: np.ndarray, phi_c: np.ndarray, max_iter: int, tol: float):
+    """`_run_em_fixed_phi` one document at a time. theta: (n_docs, K) float64 start; phi_c:
+    (n_words, K) in counts_x.dtype. Returns (theta (n_docs, K) float64, theta_c (n_docs, K), ratio
+    (nnz,), R @ phi (n_docs, K)) of each document's last kept E-step (the last three in
+    counts_x.dtype) and (E-steps, n_docs) float64 log-likelihoods, each document's after each
+    E-step (its last one repeated once it stopped; 0 for an empty document)."""
+    X = counts_x.X
+    n_docs = X.shape[0]
+    theta = theta.copy()
+    theta_c = counts_x.cast(theta)
+    ratio = np.empty(X.nnz, counts_x.dtype)
+    r_phi = np.zeros(theta.shape, counts_x.dtype)
+    block_buffer = counts_x.block_buffer(theta.shape[1])
+    histories = np.zeros((max_iter, n_docs))
+    n_e_steps = 1
+    for d in counts_x.nonempty_rows:
+        start, stop = counts_x.bounds[d], counts_x.bounds[d + 1]
+        block = block_buffer[: stop - start]
+        phi_c.take(counts_x.row_words[d], axis=0, out=block, mode="clip")
+        kept_state, doc_history = _fold_in_document(block, counts_x.data[start:stop], theta[d], max_iter, tol)
+        theta[d], theta_c[d], ratio[start:stop], r_phi[d] = kept_state
+        histories[: len(doc_history), d] = doc_history
+        histories[len(doc_history):, d] = doc_history[-1]
+        n_e_steps = max(n_e_steps, len(doc_history))
+    return theta, theta_c, ratio, r_phi, histories[:n_e_steps]
+
+
+def _document_e_step(block: np.ndarray, weights: np.ndarray, theta: np.ndarray, q_floor: float):
+    """One document's E-step with its rows of phi gathered: block (n_d, K), weights (n_d,) and
+    theta (K,) float64. Returns ((theta, theta_c (K,), ratio (n_d,), R @ phi (K,)), log-likelihood);
+    theta_c, ratio and R @ phi in block's precision."""
+    theta_c = _cast_vector(theta, block.dtype)
+    q = block @ theta_c
+    np.maximum(q, q_floor, out=q)
+    ratio = weights / q
+    log_likelihood = float(np.dot(weights, np.log(q)))  # a float32 sum over one document: ~1e-3 nats
+    return (theta, theta_c, ratio, ratio @ block), log_likelihood
+
+
+def _fold_in_document(block: np.ndarray, weights: np.ndarray, theta: np.ndarray, max_iter: int, tol: float):
+    """Over-relaxed EM for one document's p(z|d) with phi fixed (see `_run_em_fixed_phi`). block:
+    (n_d, K) its rows of phi; weights: (n_d,) its counts, both in the E-step's precision; theta:
+    (K,) float64 start. Returns (the kept E-step's (theta, theta_c, ratio, R @ phi), log-likelihood
+    after each E-step)."""
+    q_floor = _q_floor(block.dtype)
+    kept, log_likelihood = _document_e_step(block, weights, theta, q_floor)
+    history = [log_likelihood]
+    step = _FOLD_IN_FIRST_STEP
+    while len(history) < max_iter:
+        trial, trial_log_likelihood = _document_e_step(block, weights, _relaxed_theta(kept[0], kept[3], step),
+                                                       q_floor)
+        if trial_log_likelihood >= log_likelihood:
+            done = _document_converged(log_likelihood, trial_log_likelihood, tol)
+            kept, log_likelihood = trial, trial_log_likelihood
+            step = min(step * _FOLD_IN_STEP_GROWTH, _FOLD_IN_MAX_STEP)
+        else:
+            done, step = step == 1.0, 1.0
+        history.append(log_likelihood)
+        if done:
+            break
+    return kept, history
+
+
+def _cast_vector(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """A (K,) float64 vector of parameters for one document's products: a copy in dtype, entries
+    below `_FLOAT32_PARAMETER_FLOOR` (float32) or `_PARAMETER_FLOOR` (float64) set to 0, so that
+    no product is subnormal."""
+    out = values.astype(dtype)
+    out[out < (_FLOAT32_PARAMETER_FLOOR if dtype == np.float32 else _PARAMETER_FLOOR)] = 0.0
+    return out
+
+
+def _relaxed_theta(theta: np.ndarray, factor: np.ndarray, step: float) -> np.ndarray:
+    """One document's over-relaxed update: (K,) float64 theta * factor^step normalised, the
+    arithmetic of `_raised` and `normalise_rows` on one row without the flush of tiny entries
+    (the E-step's float32 cast drops them, and the returned p(z|d) is flushed)."""
+    largest = factor.max()
+    out = np.divide(factor, largest if largest > 0 else 1.0, dtype=np.float64)
+    np.power(out, step, out=out)
+    out *= theta
+    total = out.sum()
+    if total > 0:
+        out /= total
+    else:
+        out[:] = 1.0 / out.size
+    return out
+
+
+def _fold_in_short_documents(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int,
+                             tol: float):
+    """`_fold_in_documents` for a matrix of short rows: every E-step over all documents at once
+    (vectorised), a document that stopped keeping its state."""
     X = counts_x.X
     phi_c = counts_x.cast(phi)
-    gathered = phi_c.take(X.indices, axis=0) if _phi_rows_fit_cache(counts_x, phi) else None
 
     def kernel(theta_now: np.ndarray):
         theta_c = counts_x.cast(theta_now)
-        if counts_x.use_row_loop:
-            q, ratio, r_phi = _row_loop(counts_x, theta_c, phi_c, counts_x.data, gathered)
-        else:
-            q, ratio, r_phi = _vectorised(counts_x, theta_c, phi_c, counts_x.data)
+        q, ratio, r_phi = _vectorised(counts_x, theta_c, phi_c, counts_x.data)
         return theta_c, q, ratio, r_phi, _doc_log_likelihoods(counts_x, counts_x.data, q)
 
     theta = theta.copy()
     theta_c, q, ratio, r_phi, doc_ll = kernel(theta)
-    history = [float(doc_ll.sum())]
+    histories = [doc_ll.copy()]
     steps = np.full(X.shape[0], _FOLD_IN_FIRST_STEP)
-    n_e_steps = 1
-    while n_e_steps < max_iter and not converged(history, tol):
+    active = counts_x.row_lengths > 0
+    while len(histories) < max_iter and active.any():
         theta_try = normalise_rows(_raised(theta, r_phi, steps[:, None], 1))
-        theta_c_try, q_try, ratio_try, r_phi_try, doc_ll_try = kernel(theta_try)
-        n_e_steps += 1
-        kept = doc_ll_try >= doc_ll
-        if not kept.any():
-            break
+        theta_c_try, _, ratio_try, r_phi_try, doc_ll_try = kernel(theta_try)
+        kept = active & (doc_ll_try >= doc_ll)
+        small_change = np.abs(doc_ll_try - doc_ll) <= tol * np.maximum(np.abs(doc_ll_try), 1.0)
+        active &= ~((kept & small_change) | (~kept & (steps == 1.0)))
         theta[kept], theta_c[kept], r_phi[kept], doc_ll[kept] = (
             theta_try[kept], theta_c_try[kept], r_phi_try[kept], doc_ll_try[kept])
         kept_entries = np.repeat(kept, counts_x.row_lengths)
-        q[kept_entries], ratio[kept_entries] = q_try[kept_entries], ratio_try[kept_entries]
+        ratio[kept_entries] = ratio_try[kept_entries]
         steps = np.where(kept, np.minimum(steps * _FOLD_IN_STEP_GROWTH, _FOLD_IN_MAX_STEP), 1.0)
-        history.append(float(doc_ll.sum()))
-    expected = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])), log_likelihood=history[-1],
-                              ratio=ratio, theta=theta_c, phi=phi, doc_factor=r_phi)
-    return EMRun(normalise_rows(expected.n_dz), phi, history, expected, n_e_steps)
+        histories.append(doc_ll.copy())
+    return theta, theta_c, ratio, r_phi, np.array(histories)
 
 
 def fold_in_words(X: sp.csr_matrix | SparseCounts, p_d_z: np.ndarray, p_z_w: np.ndarray, max_iter: int,

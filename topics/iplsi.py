@@ -17,7 +17,8 @@ batch pLSI; every later batch of `fold_in` documents updates the model in the pa
 With `over_relaxed` (the default) the EM of steps 2 and 4 is over-relaxed
 (`keyplaces.topics.em.run_em`): a step raises EM's multiplicative update to a power and is kept
 only if the log-likelihood did not fall, else EM's plain step is taken, so each history stays
-non-decreasing; step 2 does this per document (see TopicsConfig.over_relaxed for what it buys).
+non-decreasing; step 2 does this per document, each stopping on its own log-likelihood (see
+TopicsConfig.over_relaxed for what it buys).
 
 The blocks are the posteriors steps 1-3 already hold, as the paper's step 4 says ("calculated in
 Steps (1)-(3)"): old docs x old words are those of the previous update's last window E-step, its
