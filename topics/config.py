@@ -44,7 +44,7 @@ class TopicsConfig(StrictModel):
         True, description="steps 2 and 4 by over-relaxed EM (Salakhutdinov & Roweis 2003; each step kept only if the "
         "log-likelihood does not fall, else EM's plain step). Against plain EM with 5 window and 10 fold-in "
         "iterations, python3 benchmarks/topics.py --no-lda: a fold-in at K=50 x 5k / 10k words 46 / 68 ms instead "
-        "of 86-93 / 126 (42-47 / 60-63 ms since the fold-in's temporaries were trimmed, loaded machine), ARIs of the grid's 8 rows no lower (K=50 x 5k 0.39 -> 0.56); the README run's "
+        "of 86-93 / 126 (40 / 58 ms, medians of 3 runs on a loaded machine, since step 2 runs one document at a time), ARIs of the grid's 8 rows no lower (K=50 x 5k 0.39 -> 0.56); the README run's "
         "segmentation ARI 0.456 -> 0.493")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 
