@@ -86,8 +86,34 @@ def availability(configuration: BenchConfiguration, base_config: dict) -> str | 
     return None
 
 
+def world_seed(sequence: str) -> int | None:
+    """N of a "synthetic@N" sequence (the synthetic world built from seed N), else None."""
+    name, at, seed = sequence.partition("@")
+    if name != SYNTHETIC or not at:
+        return None
+    try:
+        return int(seed)
+    except ValueError:
+        raise ConfigError(f'bench sequence {sequence}: expected "synthetic@N" with N an integer world seed') from None
+
+
+def is_synthetic(sequence: str) -> bool:
+    return sequence == SYNTHETIC or world_seed(sequence) is not None
+
+
+def with_world_seeds(sequences: list[str], seeds: list[int]) -> list[str]:
+    """Each "synthetic" of `sequences` as one "synthetic@N" per world seed (none given: unchanged)."""
+    out = []
+    for sequence in sequences:
+        out += [f"{SYNTHETIC}@{seed}" for seed in seeds] if sequence == SYNTHETIC and seeds else [sequence]
+    return out
+
+
 def sequence_label(sequence: str) -> str:
-    return SYNTHETIC if sequence == SYNTHETIC else Path(sequence).name or sequence
+    if sequence == SYNTHETIC:
+        return SYNTHETIC
+    seed = world_seed(sequence)
+    return f"{SYNTHETIC}-seed{seed}" if seed is not None else Path(sequence).name or sequence
 
 
 @dataclass
@@ -244,13 +270,15 @@ def _run_job(job: dict) -> list[dict]:
     configuration = CONFIGURATIONS[job["run_configuration"]]
     settings = merge(job["base_config"], configuration.overrides)
     sequence = job["sequence"]
-    if sequence == SYNTHETIC:
+    if is_synthetic(sequence):
         settings = merge(settings, {"dataset": {"format": SYNTHETIC}})
+        if world_seed(sequence) is not None:
+            settings = merge(settings, {"synthetic": {"seed": world_seed(sequence)}})
     config = config_from_dict(settings, f"bench configuration {configuration.name}")
     out_dir = Path(job["out_dir"])
     label = sequence_label(sequence)
     log.info("bench: %s under %s -> %s", label, configuration.name, out_dir)
-    pipeline = Pipeline(Path(sequence), out_dir, config, progress=False)
+    pipeline = Pipeline(Path(SYNTHETIC if is_synthetic(sequence) else sequence), out_dir, config, progress=False)
     summary = pipeline.run().summary
     evaluation = EvaluationConfig()
     try:
@@ -367,6 +395,30 @@ def run_bench(sequences: list[str], configuration_names: list[str], out_dir: str
     return rows
 
 
+SPREAD_COLUMNS = ("kept_percent", "ari", "nmi", "ari_in_view", "loop_precision", "loop_recall", "ate_optimised_m")
+
+
+def over_world_seeds(rows: list[dict]) -> list[dict]:
+    """Per configuration run on two or more synthetic world seeds: each SPREAD_COLUMNS figure's mean,
+    standard deviation (ddof 0), min and max over the seeds (columns no seed has are left out)."""
+    by_configuration: dict[str, list[dict]] = {}
+    for row in rows:
+        if row.get("available") and row["sequence"].startswith(f"{SYNTHETIC}-seed"):
+            by_configuration.setdefault(row["configuration"], []).append(row)
+    out = []
+    for name, seeded in by_configuration.items():
+        if len(seeded) < 2:
+            continue
+        entry = {"configuration": name, "seeds": len(seeded)}
+        for column in SPREAD_COLUMNS:
+            values = np.array([r[column] for r in seeded if r.get(column) is not None], dtype=np.float64)
+            if values.size:
+                entry[column] = {"mean": float(values.mean()), "sd": float(values.std()), "min": float(values.min()),
+                                 "max": float(values.max()), "runs": int(values.size)}
+        out.append(entry)
+    return out
+
+
 def write_bench_files(out_dir: Path, rows: list[dict], settings: dict) -> None:
     import csv
     import io
@@ -376,7 +428,7 @@ def write_bench_files(out_dir: Path, rows: list[dict], settings: dict) -> None:
     write_json(out_dir / "bench.json", {"settings": settings, "columns": list(COLUMNS),
                                         "timing_columns": sorted(TIMING_COLUMNS),
                                         "configurations": {n: c.description for n, c in CONFIGURATIONS.items()},
-                                        "rows": rows})
+                                        "rows": rows, "over_world_seeds": over_world_seeds(rows)})
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(COLUMNS), lineterminator="\n")
     writer.writeheader()
@@ -431,7 +483,23 @@ def bench_table(rows: list[dict]):
     return table
 
 
+def spread_table(spread: list[dict]):
+    """A rich Table of `over_world_seeds`: mean ± sd (min-max) of each figure, a line per configuration."""
+    from rich.table import Table
+
+    table = Table(title="over world seeds: mean ± sd (min-max)")
+    table.add_column("configuration")
+    table.add_column("seeds", justify="right")
+    for column in SPREAD_COLUMNS:
+        table.add_column(column.replace("_", " "), justify="right")
+    for entry in spread:
+        cells = [f"{s['mean']:.3g} ± {s['sd']:.2g} ({s['min']:.3g}-{s['max']:.3g})" if (s := entry.get(c)) else "-"
+                 for c in SPREAD_COLUMNS]
+        table.add_row(entry["configuration"], str(entry["seeds"]), *cells)
+    return table
+
+
 def check_sequences(sequences: list[str]) -> None:
     for sequence in sequences:
-        if sequence != SYNTHETIC and not Path(sequence).exists():
-            raise ConfigError(f"bench sequence {sequence}: no such file or folder (or \"synthetic\")")
+        if not is_synthetic(sequence) and not Path(sequence).exists():
+            raise ConfigError(f"bench sequence {sequence}: no such file or folder (or \"synthetic\", \"synthetic@N\")")

@@ -292,6 +292,20 @@ def _split_list(values: list[str] | None) -> list[str]:
     return [item.strip() for value in values or [] for item in value.split(",") if item.strip()]
 
 
+def _seed_list(text: str | None) -> list[int]:
+    """"0,1,2" or "0-4" (or both, comma separated) -> world seeds."""
+    from keyplaces.errors import ConfigError
+
+    seeds = []
+    for item in _split_list([text] if text else []):
+        low, dash, high = item.partition("-")
+        try:
+            seeds += list(range(int(low), int(high) + 1)) if dash else [int(item)]
+        except ValueError:
+            raise ConfigError(f"--world-seeds {text}: expected integers like 0,1,2 or a range like 0-4") from None
+    return seeds
+
+
 @app.command()
 @user_errors
 def bench(
@@ -301,16 +315,20 @@ def bench(
         "--configs", help="ours, fixed-interval, kmeans-vocabulary, lda-topics (default: all), repeatable or "
         "comma separated")] = None,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config every run starts from")] = None,
+    world_seeds: Annotated[Optional[str], typer.Option(
+        "--world-seeds", help='run "synthetic" once per world seed, e.g. 0,1,2 or 0-4, and print mean and '
+        "spread over them")] = None,
     jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, help="parallel runs (default: one per core)")] = None,
     ray: Annotated[Optional[str], typer.Option("--ray", help='Ray cluster address, or "local" to start a local '
                                                "instance (needs the extra keyplaces\\[ray])")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="bench folder (default results/bench/<timestamp>)")] = None,
 ) -> None:
     """Run sequences x configurations, print one comparison table, write bench.csv and bench.json."""
-    from keyplaces.bench import CONFIGURATIONS, bench_table, check_sequences, run_bench
+    from keyplaces.bench import (CONFIGURATIONS, bench_table, check_sequences, over_world_seeds, run_bench,
+                                 spread_table, with_world_seeds)
     from keyplaces.config import load_config
 
-    sequence_list = _split_list(sequences) or ["synthetic"]
+    sequence_list = with_world_seeds(_split_list(sequences) or ["synthetic"], _seed_list(world_seeds))
     check_sequences(sequence_list)
     base = {}
     if config is not None:
@@ -326,7 +344,11 @@ def bench(
 
     rows = run_bench(sequence_list, _split_list(configs) or list(CONFIGURATIONS), out, base, jobs, ray, done)
     # piped into a file the table keeps its columns instead of squeezing into 80 characters
-    (console if console.is_terminal else Console(width=200)).print(bench_table(rows))
+    printer = console if console.is_terminal else Console(width=200)
+    printer.print(bench_table(rows))
+    spread = over_world_seeds(rows)
+    if spread:
+        printer.print(spread_table(spread))
     console.print(f"written {out / 'bench.csv'} and {out / 'bench.json'}")
 
 

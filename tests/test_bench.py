@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from keyplaces.bench import (CONFIGURATIONS, availability, comparable, fixed_interval_frames, nearest_selected_labels,
-                             plan_jobs, resolve_configurations, run_bench, selection_coverage, selection_figures)
+                             over_world_seeds, plan_jobs, resolve_configurations, run_bench, selection_coverage,
+                             selection_figures, sequence_label, with_world_seeds, world_seed)
 from keyplaces.errors import ConfigError
 
 
@@ -59,6 +60,31 @@ def test_unavailable_configurations_are_marked_and_derived_ones_share_their_run(
         resolve_configurations(["ours", "nope"])
 
 
+def test_world_seeds_expand_the_synthetic_sequence_into_one_labelled_run_per_world(tmp_path):
+    sequences = with_world_seeds(["synthetic", "/data/06"], [3, 4])
+    assert sequences == ["synthetic@3", "synthetic@4", "/data/06"]
+    assert with_world_seeds(["synthetic"], []) == ["synthetic"]
+    assert [world_seed(s) for s in sequences] == [3, 4, None] and world_seed("synthetic") is None
+    assert [sequence_label(s) for s in sequences] == ["synthetic-seed3", "synthetic-seed4", "06"]
+    jobs, _ = plan_jobs(sequences, resolve_configurations(["ours"]), {}, tmp_path)
+    assert [j.out_dir[len(str(tmp_path)) + 1:] for j in jobs] == ["00-synthetic-seed3/ours", "01-synthetic-seed4/ours",
+                                                                  "02-06/ours"]
+    with pytest.raises(ConfigError, match="integer world seed"):
+        world_seed("synthetic@x")
+
+
+def test_over_world_seeds_gives_mean_spread_and_range_of_the_seeded_runs():
+    rows = [{"sequence": f"synthetic-seed{i}", "configuration": "ours", "available": True, "ari": ari,
+             "kept_percent": 2.0, "loop_precision": None} for i, ari in enumerate((0.2, 0.4, 0.6))]
+    rows.append({"sequence": "06", "configuration": "ours", "available": True, "ari": 0.9})
+    rows.append({"sequence": "synthetic-seed0", "configuration": "lda-topics", "available": True, "ari": 0.1})
+    (entry,) = over_world_seeds(rows)  # one seed of lda-topics: no spread
+    assert entry["configuration"] == "ours" and entry["seeds"] == 3
+    assert entry["ari"]["mean"] == pytest.approx(0.4) and entry["ari"]["sd"] == pytest.approx(np.std([0.2, 0.4, 0.6]))
+    assert (entry["ari"]["min"], entry["ari"]["max"], entry["ari"]["runs"]) == (0.2, 0.6, 3)
+    assert entry["kept_percent"]["sd"] == 0.0 and "loop_precision" not in entry
+
+
 TINY = {"synthetic": {"width": 160, "height": 120, "frames": 40}, "frontend": {"features": {"n_features": 300}},
         "topics": {"window": 30, "fold_in": 10}}
 
@@ -95,4 +121,30 @@ def test_bench_command_rejects_unknown_sequences_and_configurations(tmp_path):
     assert proc.returncode == 2 and "missing: no such file" in proc.stderr and "Traceback" not in proc.stderr
     proc = bench("--configs", "ours,nope")
     assert proc.returncode == 2 and "expected some of ours, fixed-interval" in proc.stderr
+    proc = bench("--world-seeds", "0,x")
+    assert proc.returncode == 2 and "--world-seeds 0,x: expected integers" in proc.stderr
     assert not (tmp_path / "b" / "bench.csv").exists()
+
+
+@pytest.mark.slow
+def test_bench_over_world_seeds_runs_each_world_and_summarises_them(tmp_path):
+    import subprocess
+    import sys
+
+    import yaml
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump(TINY))
+    out = tmp_path / "b"
+    proc = subprocess.run([sys.executable, "-m", "keyplaces", "bench", "--config", str(config), "--configs", "ours",
+                           "--world-seeds", "1-2", "--jobs", "2", "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "over world seeds" in proc.stdout
+    written = json.loads((out / "bench.json").read_text())
+    assert [r["sequence"] for r in written["rows"]] == ["synthetic-seed1", "synthetic-seed2"]
+    for index, seed in enumerate((1, 2)):
+        summary = json.loads((out / f"{index:02d}-synthetic-seed{seed}" / "ours" / "summary.json").read_text())
+        assert summary["sequence"]["name"] == f"synthetic-office-seed{seed}"
+    (spread,) = written["over_world_seeds"]
+    kept = [r["kept_percent"] for r in written["rows"]]
+    assert spread["seeds"] == 2 and spread["kept_percent"]["mean"] == pytest.approx(np.mean(kept))
