@@ -300,9 +300,12 @@ def _seed_list(text: str | None) -> list[int]:
     for item in _split_list([text] if text else []):
         low, dash, high = item.partition("-")
         try:
-            seeds += list(range(int(low), int(high) + 1)) if dash else [int(item)]
+            first, last = (int(low), int(high)) if dash else (int(item), int(item))
         except ValueError:
             raise ConfigError(f"--world-seeds {text}: expected integers like 0,1,2 or a range like 0-4") from None
+        if last < first:
+            raise ConfigError(f"--world-seeds {text}: the range {item} is empty (expected low-high, low <= high)")
+        seeds += range(first, last + 1)
     return seeds
 
 

@@ -123,6 +123,8 @@ def test_bench_command_rejects_unknown_sequences_and_configurations(tmp_path):
     assert proc.returncode == 2 and "expected some of ours, fixed-interval" in proc.stderr
     proc = bench("--world-seeds", "0,x")
     assert proc.returncode == 2 and "--world-seeds 0,x: expected integers" in proc.stderr
+    proc = bench("--world-seeds", "4-2")
+    assert proc.returncode == 2 and "the range 4-2 is empty" in proc.stderr
     assert not (tmp_path / "b" / "bench.csv").exists()
 
 

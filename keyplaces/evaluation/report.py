@@ -129,7 +129,7 @@ def run_summary_table(summary: dict) -> Table:
 def segmentation_rows(truth: dict) -> list[tuple[str, str]]:
     """(label, "ARI / NMI") rows of a summary's ground-truth segmentation scores: against the place
     the camera is in, and where the sequence has view labels, against the area in view and the
-    view labels' own score against the camera's area (the most a segmentation by appearance gets)."""
+    view labels' own score against the camera's area (what a segmentation that follows the view exactly gets)."""
     rows = []
     for key, name in (("segmentation", "segmentation ARI / NMI"), ("segmentation_in_view", "  against the area in view"),
                       ("segmentation_view_bound", "  the view labels themselves")):
