@@ -20,14 +20,15 @@ import keyplaces
 from keyplaces.config import config_from_dict
 from keyplaces.errors import ConfigError, KeyplacesError, StateFileError
 from keyplaces.loopclosure.persistence import (DESCRIPTOR_DTYPES, keyframe_data_from_state, keyframe_data_state_arrays,
-                                               loop_closer_state_arrays, pose_graph_state_arrays, restore_loop_closer,
-                                               restore_pose_graph, restore_sparse_graph, sparse_graph_state_arrays)
+                                               loop_closer_state_arrays, pack_descriptors, pose_graph_state_arrays,
+                                               restore_loop_closer, restore_pose_graph, restore_sparse_graph,
+                                               sparse_graph_state_arrays)
 from keyplaces.loopclosure.verification import KeyframeData
 from keyplaces.places.discovery import WindowSnapshot
 from keyplaces.places.persistence import discovery_state_arrays, restore_discovery
 from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
 from keyplaces.slam.types import STATUSES
-from keyplaces.state import StateArrays, pack_ragged, prefixed, read_state, write_state
+from keyplaces.state import StateArrays, prefixed, read_state, write_state
 from keyplaces.topics.persistence import restore_topic_model, topic_model_state_arrays
 from keyplaces.types import Calibration
 from keyplaces.vocab.persistence import load_vocabulary, save_vocabulary
@@ -233,14 +234,9 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
 
 def _queued_descriptor_arrays(queued: dict[int, tuple[np.ndarray, int]]) -> dict[str, np.ndarray]:
     """Arrays of MappingSystem._queued_descriptors: frame id -> (descriptors, vocabulary version)."""
-    dtypes = {d.dtype for d, _ in queued.values()}
-    if len(dtypes) > 1:
-        raise ValueError("queued documents with mixed descriptor dtypes cannot be saved")
-    dtype = dtypes.pop() if dtypes else np.uint8
-    dim = next(iter(queued.values()))[0].shape[1] if queued else 32
     arrays = {"queued_frame": np.array(list(queued), np.int64),
               "queued_version": np.array([v for _, v in queued.values()], np.int64)}
-    arrays.update(pack_ragged("queued_descriptors", [d for d, _ in queued.values()], dtype, (dim,)))
+    arrays.update(pack_descriptors("queued_descriptors", [d for d, _ in queued.values()], "queued documents"))
     return arrays
 
 

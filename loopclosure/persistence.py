@@ -174,18 +174,25 @@ def restore_sparse_graph(graph: SparsePoseGraph, arrays: StateArrays, meta: dict
 
 # ---- keyframe data and the loop closer -----------------------------------------------------------
 
+def pack_descriptors(name: str, descriptors: list[np.ndarray], owner: str) -> dict[str, np.ndarray]:
+    """pack_ragged arrays of per-item (n_i, D) descriptors, all of one dtype (an empty list: uint8, D = 32,
+    ORB's); `owner` names the items in the error for mixed dtypes. Read back with
+    `arrays.ragged(name, DESCRIPTOR_DTYPES, (None,))`."""
+    dtypes = {d.dtype for d in descriptors}
+    if len(dtypes) > 1:
+        raise ValueError(f"{owner} with mixed descriptor dtypes cannot be saved")
+    dtype = dtypes.pop() if dtypes else np.uint8
+    dim = descriptors[0].shape[1] if descriptors else 32
+    return pack_ragged(name, descriptors, dtype, (dim,))
+
+
 def keyframe_data_state_arrays(table: dict[int, KeyframeData]) -> dict[str, np.ndarray]:
     """Arrays of {keyframe id: KeyframeData} (descriptors all of one dtype)."""
     items = list(table.items())
-    dtypes = {d.descriptors.dtype for _, d in items}
-    dtype = dtypes.pop() if len(dtypes) == 1 else np.uint8
-    if dtypes:
-        raise ValueError("keyframe data with mixed descriptor dtypes cannot be saved")
-    dim = items[0][1].descriptors.shape[1] if items else 32
     arrays = {"id": np.array([k for k, _ in items], np.int64),
               "frame_id": np.array([d.frame_id for _, d in items], np.int64)}
     arrays.update(pack_ragged("keypoints", [d.keypoints for _, d in items], np.float32, (2,)))
-    arrays.update(pack_ragged("descriptors", [d.descriptors for _, d in items], dtype, (dim,)))
+    arrays.update(pack_descriptors("descriptors", [d.descriptors for _, d in items], "keyframe data"))
     arrays.update(pack_ragged("points_c", [d.points_c for _, d in items], np.float32, (3,)))
     return arrays
 
