@@ -398,16 +398,10 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
     return EMRun(theta, phi, history, expected, n_e_steps)
 
 
-def _phi_rows_fit_cache(counts_x: SparseCounts, phi: np.ndarray) -> bool:
-    """True when a fixed-phi EM gathers phi[X.indices] once for all its iterations: the row loop's
-    path, at most `_MAX_CACHED_ENTRIES` entries."""
-    return counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES
-
-
 def _run_plain_em(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
                   fix_phi: bool = False) -> EMRun:
     """EM without over-relaxation: every E-step recorded, the M-step EM's own."""
-    if fix_phi and _phi_rows_fit_cache(counts_x, phi):
+    if fix_phi and counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES:
         return _run_em_cached_phi(counts_x, theta, phi, max_iter, tol)
     history: list[float] = []
     counts = None
@@ -454,9 +448,10 @@ def _doc_log_likelihoods(counts: SparseCounts, weights: np.ndarray, q: np.ndarra
     return out
 
 
-def _document_converged(previous: float, current: float, tol: float) -> bool:
-    """A document's stopping rule: its log-likelihood changed by at most tol relative (`converged`)."""
-    return abs(current - previous) <= tol * max(abs(current), 1.0)
+def _document_converged(previous, current, tol: float):
+    """A document's stopping rule: its log-likelihood changed by at most tol relative (`converged`);
+    previous, current: floats, or (n_docs,) arrays for one answer per document."""
+    return np.abs(current - previous) <= tol * np.maximum(np.abs(current), 1.0)
 
 
 def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
@@ -592,8 +587,7 @@ def _fold_in_short_documents(counts_x: SparseCounts, theta: np.ndarray, phi: np.
         theta_try = normalise_rows(_raised(theta, r_phi, steps[:, None], 1))
         theta_c_try, _, ratio_try, r_phi_try, doc_ll_try = kernel(theta_try)
         kept = active & (doc_ll_try >= doc_ll)
-        small_change = np.abs(doc_ll_try - doc_ll) <= tol * np.maximum(np.abs(doc_ll_try), 1.0)
-        active &= ~((kept & small_change) | (~kept & (steps == 1.0)))
+        active &= ~((kept & _document_converged(doc_ll, doc_ll_try, tol)) | (~kept & (steps == 1.0)))
         theta[kept], theta_c[kept], r_phi[kept], doc_ll[kept] = (
             theta_try[kept], theta_c_try[kept], r_phi_try[kept], doc_ll_try[kept])
         kept_entries = np.repeat(kept, counts_x.row_lengths)
