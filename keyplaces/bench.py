@@ -270,15 +270,16 @@ def _run_job(job: dict) -> list[dict]:
     configuration = CONFIGURATIONS[job["run_configuration"]]
     settings = merge(job["base_config"], configuration.overrides)
     sequence = job["sequence"]
-    if is_synthetic(sequence):
+    synthetic, seed = is_synthetic(sequence), world_seed(sequence)
+    if synthetic:
         settings = merge(settings, {"dataset": {"format": SYNTHETIC}})
-        if world_seed(sequence) is not None:
-            settings = merge(settings, {"synthetic": {"seed": world_seed(sequence)}})
+    if seed is not None:
+        settings = merge(settings, {"synthetic": {"seed": seed}})
     config = config_from_dict(settings, f"bench configuration {configuration.name}")
     out_dir = Path(job["out_dir"])
     label = sequence_label(sequence)
     log.info("bench: %s under %s -> %s", label, configuration.name, out_dir)
-    pipeline = Pipeline(Path(SYNTHETIC if is_synthetic(sequence) else sequence), out_dir, config, progress=False)
+    pipeline = Pipeline(Path(SYNTHETIC if synthetic else sequence), out_dir, config, progress=False)
     summary = pipeline.run().summary
     evaluation = EvaluationConfig()
     try:
