@@ -226,15 +226,14 @@ def test_sparse_e_step_kernels_match_the_explicit_posterior():
     rng = np.random.default_rng(0)
     theta, phi = rng.dirichlet(np.ones(4), size=60), rng.dirichlet(np.ones(300), size=4).T
     n_dz, n_wz, ll = _dense_expected_counts(corpus.X, theta, phi)
-    for use_row_loop in (True, False):
-        counts = SparseCounts(corpus.X)
-        if not use_row_loop:  # the vectorised path for matrices of short rows
-            counts = SparseCounts(corpus.X)
-            counts.use_row_loop, counts.rows = False, np.repeat(np.arange(60), np.diff(corpus.X.indptr))
-        got = e_step(counts, theta, phi)
-        np.testing.assert_allclose(got.n_dz, n_dz, rtol=1e-10)
-        np.testing.assert_allclose(got.n_wz, n_wz, rtol=1e-10, atol=1e-14)
-        assert got.log_likelihood == pytest.approx(ll, rel=1e-12)
+    for dtype, rtol in ((np.float64, 1e-10), (np.float32, 2e-5)):
+        got = e_step(SparseCounts(corpus.X, dtype), theta, phi)
+        np.testing.assert_allclose(got.n_dz, n_dz, rtol=rtol)
+        np.testing.assert_allclose(got.n_wz, n_wz, rtol=rtol, atol=1e-14)
+        assert got.log_likelihood == pytest.approx(ll, rel=rtol / 10)
+        # f / q per entry, in CSR order
+        q = np.einsum("ij,ij->i", theta[np.repeat(np.arange(60), np.diff(corpus.X.indptr))], phi[corpus.X.indices])
+        np.testing.assert_allclose(got.entry_ratios(), corpus.X.data / q, rtol=rtol)
     # a zero weight leaves its entry out: the same as deleting it from the matrix
     weights = corpus.X.data.copy()
     weights[::3] = 0.0
@@ -247,16 +246,21 @@ def test_sparse_e_step_kernels_match_the_explicit_posterior():
     np.testing.assert_allclose(with_weights.n_wz, reference.n_wz, rtol=1e-12, atol=1e-300)
 
 
-def test_fixed_phi_em_with_cached_gather_equals_the_plain_loop(monkeypatch):
-    from keyplaces.topics import em
+def test_a_slid_window_carries_its_by_word_order_from_the_last_window():
+    """The window's entries word by word, merged from the last window's less its first rows plus
+    the new batch (with new words), equal the transposed stacked matrix's."""
+    from keyplaces.topics.em import SparseCounts
 
-    corpus = planted_corpus(50, 400, 5, doc_length=150, seed=4)
-    theta0 = em.normalise_rows(np.zeros((50, 5)))
-    cached = em.run_em(corpus.X, theta0, corpus.p_w_z, 30, 1e-8, fix_phi=True)
-    monkeypatch.setattr(em, "_MAX_CACHED_ENTRIES", 0)
-    plain = em.run_em(corpus.X, theta0, corpus.p_w_z, 30, 1e-8, fix_phi=True)
-    np.testing.assert_array_equal(cached[0], plain[0])
-    assert cached[2] == plain[2] and np.all(np.diff(plain[2]) >= 0)
+    X = planted_corpus(80, 300, 4, doc_length=60, seed=3).X
+    old, batch = X[:60, :250], X[60:]
+    for n_removed in (0, 1, 17):
+        for dtype in (np.float64, np.float32):
+            merged = SparseCounts(old, dtype).stacked_by_word(n_removed, SparseCounts(batch, dtype), 300)
+            transposed = SparseCounts(sp.vstack([sp.hstack([old[n_removed:], sp.csr_matrix((60 - n_removed, 50))]),
+                                                 batch], format="csr"), dtype).by_word
+            for got, want in zip(merged, transposed):
+                np.testing.assert_array_equal(got, want)
+                assert got.dtype == want.dtype
 
 
 def test_parameters_never_go_subnormal():
@@ -387,10 +391,9 @@ def test_a_turned_down_over_relaxed_step_falls_back_to_the_plain_em_step(monkeyp
 
 
 def test_e_step_of_words_no_topic_of_their_document_explains():
-    """q(d, w) = 0 (the document's topics give the word no mass): the row loop floors those entries
-    after its pass and agrees with the vectorised path, which floors every entry; the entries
-    contribute no counts."""
-    from keyplaces.topics.em import SparseCounts, e_step
+    """q(d, w) = 0 (the document's topics give the word no mass): those entries are floored, give
+    finite counts and contribute none; float32 and float64 agree."""
+    from keyplaces.topics.em import SparseCounts, _q_floor, e_step
 
     X = planted_corpus(60, 300, 4, doc_length=80, seed=2).X
     rng = np.random.default_rng(1)
@@ -404,16 +407,14 @@ def test_e_step_of_words_no_topic_of_their_document_explains():
     expected_totals = np.asarray(X.sum(axis=1)).ravel()
     expected_totals[:20] -= unexplained
     for dtype, rtol in ((np.float64, 1e-12), (np.float32, 1e-5)):
-        loop = SparseCounts(X, dtype)
-        vectorised = SparseCounts(X, dtype)
-        vectorised.use_row_loop, vectorised.rows = False, np.repeat(np.arange(60), np.diff(X.indptr))
-        assert loop.use_row_loop
-        got, reference = e_step(loop, theta, phi), e_step(vectorised, theta, phi)
+        got, reference = e_step(SparseCounts(X, dtype), theta, phi), e_step(SparseCounts(X, np.float64), theta, phi)
         assert np.all(np.isfinite(got.n_dz)) and np.all(np.isfinite(got.n_wz))
         np.testing.assert_allclose(got.n_dz, reference.n_dz, rtol=rtol, atol=1e-12)
         np.testing.assert_allclose(got.n_wz, reference.n_wz, rtol=rtol, atol=1e-12)
         np.testing.assert_allclose(got.n_dz.sum(axis=1), expected_totals, rtol=rtol)
-        assert got.log_likelihood == pytest.approx(reference.log_likelihood, rel=rtol)
+        q = np.einsum("ij,ij->i", theta[np.repeat(np.arange(60), np.diff(X.indptr))], phi[X.indices])
+        floored = np.maximum(q, _q_floor(np.dtype(dtype)))  # an entry's floor is the precision's
+        assert got.log_likelihood == pytest.approx(float(X.data @ np.log(floored)), rel=rtol)
 
 
 def test_fold_in_with_phi_fixed_stops_each_document_at_the_em_optimum():

@@ -12,15 +12,11 @@ with R the sparse matrix f(d,w) / q(d,w) on X's nonzeros. Work and memory are O(
 documents x words (x topics) array is ever formed. The same kernel serves the symmetric form of
 equations (9) and (11) of the paper by passing p(d|z) and p(z|w) in the roles of theta and phi.
 
-The E-step walks the documents: for document d it gathers the rows of phi of d's words once,
-P_d = phi[words(d)] (n_d, K), and uses that block for both q(d, .) = P_d @ theta[d] and
-(R @ phi)[d] = r_d @ P_d, two BLAS matrix-vector products on a block that stays in cache. R.T @ theta
-is scipy's CSC product on R's transposed view (no transpose is built). The fold-in of new
-documents with phi fixed (IpLSI's step 2) runs each document's whole EM on its gathered block
-(`_fold_in_document`). Where the time goes at K=50, 10,000 words, a 500-document window of ~940
-distinct words each (benchmarks/topics.py, one core, loaded machine): a window E-step ~16 ms, of
-which the gathers ~4.3 (numpy's take copies a 200-byte row in ~9 ns), the two products ~4.5,
-R.T @ theta ~4.1 (scipy's loop, ~8.7 ns per entry, linear in K).
+The loops over X's entries are compiled (`keyplaces.topics.kernels`). An E-step walks X word by
+word (`SparseCounts.by_word`, a sliding window's carried from the last window's by
+`stacked_by_word` rather than transposed anew) and forms q, R and both factors in one pass. The
+fold-in of new documents with phi fixed (IpLSI's step 2) runs each document's whole EM on its
+gathered rows of phi (`kernels.fold_in_documents`).
 
 Over-relaxed EM (`run_em(over_relaxed=True)`, IpLSI's default): EM's M-step sets theta[d,z]
 proportional to theta[d,z] (R @ phi)[d,z] and phi[w,z] to phi[w,z] (R.T @ theta)[w,z]; raising
@@ -29,7 +25,7 @@ only when the next E-step finds the log-likelihood not lower, else EM's plain st
 history never decreases and the extra cost is an E-step per turned-down step.
 
 Precision: a SparseCounts carries the dtype its products run in (float64 by default; the models use
-float32, which halves the memory traffic of the gathers and sparse products that bound an E-step).
+float32, which halves the memory traffic that bounds an E-step).
 The parameters, the expected counts the E-step returns and the M-step's normalisation stay float64,
 and the log-likelihood is summed in float64 (its logarithms taken in the products' precision), so
 rounding in float32 products perturbs each q(d,w) by ~1e-7 relative and the window's
@@ -39,10 +35,20 @@ log-likelihood by ~0.02 nats in ~6e6 (measured), far below EM's increments.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
+
+from keyplaces.topics.kernels import (
+    e_step_by_word,
+    fold_in_documents,
+    merged_by_word,
+    normalise_columns_into,
+    normalised_columns,
+    rows_word_factor,
+)
 
 # Floor on q(d, w): a word a model gives exactly zero probability would otherwise make log(0).
 _Q_FLOOR = 1e-300
@@ -52,11 +58,6 @@ _FLOAT32_PARAMETER_FLOOR = 1e-18
 _FLOAT32_Q_FLOOR = 1e-30
 # Parameters below this are 0: any product of two others stays a normal float (see _flush_tiny).
 _PARAMETER_FLOOR = 1e-100
-# Below this many entries per row on average, the per-row loop's Python overhead outweighs the
-# gathers it saves: the E-step then gathers in vectorised chunks instead.
-_MIN_ROW_NNZ_FOR_LOOP = 24
-# Largest phi[X.indices] (entries) a fixed-phi EM keeps gathered across its iterations (32 MB).
-_MAX_CACHED_ENTRIES = 1 << 22
 # Over-relaxed EM (see run_em): the exponents of EM's multiplicative update of theta and of phi in
 # the first step of a run, and in the steps after a kept over-relaxed one (a second step as long as
 # the first is mostly turned down). Measured on benchmarks/topics.py's grid (see TopicsConfig).
@@ -74,8 +75,10 @@ class ExpectedCounts:
     """Expected counts of one E-step. n_dz: (n_docs, K) float64; n_wz: (n_words, K) float64 ((0, K)
     when the E-step skipped the words, None until `with_word_counts` when it formed only their
     factor); log_likelihood: sum f(d,w) log q(d,w) under the parameters
-    the E-step was run with. ratio: (nnz,) f(d,w) / q(d,w) on X's entries, theta: (n_docs, K) and
-    phi: (n_words, K) those parameters (theta in the products' precision), kept so that the word
+    the E-step was run with. ratio: (nnz,) f(d,w) / q(d,w) on X's entries in CSR order (`entry_ratios`;
+    an E-step by word leaves it None and keeps ratio_by_word: (its values in by-word order, the
+    ByWord of X), put in CSR order only when asked for); theta: (n_docs, K)
+    and phi: (n_words, K) those parameters (theta in the products' precision), kept so that the word
     counts of any rows can be formed later without another E-step (`word_counts`). doc_factor:
     (n_docs, K) R @ phi and word_factor: (n_words, K) R.T @ theta (None without the words), in the
     products' precision: EM's multiplicative factors, n_dz = theta * doc_factor, n_wz = phi * word_factor."""
@@ -88,60 +91,72 @@ class ExpectedCounts:
     phi: np.ndarray | None = None
     doc_factor: np.ndarray | None = None
     word_factor: np.ndarray | None = None
+    ratio_by_word: tuple[np.ndarray, ByWord] | None = None
+
+    def entry_ratios(self) -> np.ndarray:
+        """(nnz,) f(d,w) / q(d,w) in X's CSR order."""
+        if self.ratio is None:
+            values, by_word = self.ratio_by_word
+            self.ratio = np.empty_like(values)
+            self.ratio[by_word.position] = values
+        return self.ratio
 
 
-def row_index(X: sp.csr_matrix) -> np.ndarray:
-    """(nnz,) int64 document index of each stored entry of CSR X."""
-    return np.repeat(np.arange(X.shape[0], dtype=np.int64), np.diff(X.indptr))
+class ByWord(NamedTuple):
+    """A CSR matrix's entries in CSC order (word by word, documents ascending within a word):
+    colptr (n_words + 1,) and rows (nnz,) int64, its CSC structure; position (nnz,) int64 the CSR
+    index of each entry; data (nnz,) the counts in that order, in the E-step's precision."""
+
+    colptr: np.ndarray
+    rows: np.ndarray
+    position: np.ndarray
+    data: np.ndarray
 
 
 class SparseCounts:
     """A CSR count matrix with what every E-step on it needs, computed once per matrix.
 
     X: (n_docs, n_words) CSR float64 with sorted indices. dtype: float64 or float32, the precision
-    of the E-step's products; data: (nnz,) X.data in that dtype. bounds: the row pointer as Python
-    ints; row_words: one (n_d,) view of X.indices per row; rows: (nnz,) row of each entry (only for
-    matrices of short rows, which take the vectorised path); the scratch buffers of the E-step.
+    of the E-step's products; data: (nnz,) X.data in that dtype; by_word: its entries in the
+    E-step's order (formed on first use unless given).
     """
 
-    def __init__(self, X: sp.csr_matrix, dtype=np.float64):
+    def __init__(self, X: sp.csr_matrix, dtype=np.float64, by_word: ByWord | None = None):
         self.X = X
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
             raise ValueError(f"E-step precision must be float64 or float32, got {self.dtype}")
         self.data = X.data.astype(self.dtype, copy=False)
-        self.row_lengths = np.diff(X.indptr)
-        self.use_row_loop = X.nnz >= _MIN_ROW_NNZ_FOR_LOOP * max(X.shape[0], 1)
-        if self.use_row_loop:
-            self.bounds = X.indptr.tolist()
-            indices, bounds = X.indices, self.bounds
-            self.row_words = [indices[bounds[d]:bounds[d + 1]] for d in range(X.shape[0])]  # np.split is slower
-            self.nonempty_rows = np.flatnonzero(self.row_lengths).tolist()
-            self.rows = None
-        else:
-            self.rows = row_index(X)
-        self._block = np.empty((0, 0))
+        if by_word is not None:
+            self.by_word = by_word
 
-    def block_buffer(self, n_topics: int) -> np.ndarray:
-        """(max row length, n_topics) scratch in self.dtype for the gathered rows of phi."""
-        longest = int(self.row_lengths.max()) if self.row_lengths.size else 0
-        if self._block.shape != (longest, n_topics) or self._block.dtype != self.dtype:
-            self._block = np.empty((longest, n_topics), self.dtype)
-        return self._block
+    @cached_property
+    def by_word(self) -> ByWord:
+        """X's entries word by word, the order of the E-step's loop (`e_step_by_word`); given to the
+        constructor when it is known (a sliding window's, `stacked_by_word`), else transposed."""
+        X = self.X
+        T = sp.csr_matrix((np.arange(X.nnz), X.indices, X.indptr), shape=X.shape).tocsc()
+        return ByWord(colptr=T.indptr.astype(np.int64), rows=T.indices.astype(np.int64), position=T.data,
+                      data=self.data.take(T.data))
+
+    def stacked_by_word(self, n_removed: int, batch: SparseCounts, n_words: int) -> ByWord:
+        """The by-word order of [X[n_removed:]; batch.X] (batch.X with n_words >= X's columns), from
+        this matrix's (no transpose of the whole)."""
+        if batch.dtype != self.dtype:
+            raise ValueError(f"stacking counts of precision {self.dtype} and {batch.dtype}")
+        mine, B = self.by_word, batch.X
+        return ByWord(*merged_by_word(mine.colptr, mine.rows, mine.position, mine.data, self.X.shape[0], n_removed,
+                                      n_words, B.indptr, B.indices, batch.data))
 
     def cast(self, values: np.ndarray) -> np.ndarray:
         """values in the precision of the products (no copy when they already are); cast to
         float32, entries below `_FLOAT32_PARAMETER_FLOOR` become 0 (no subnormal products)."""
         if values.dtype == self.dtype:
-            return values
+            return np.ascontiguousarray(values)
         out = values.astype(self.dtype)
         if self.dtype == np.float32:
             np.multiply(out, out >= _FLOAT32_PARAMETER_FLOOR, out=out)
         return out
-
-    def ratio_matrix(self, ratio: np.ndarray) -> sp.csr_matrix:
-        """R: the (n_docs, n_words) CSR matrix of `ratio` (nnz,) on X's structure."""
-        return sp.csr_matrix((ratio, self.X.indices, self.X.indptr), shape=self.X.shape)
 
 
 def _q_floor(dtype: np.dtype) -> float:
@@ -157,72 +172,6 @@ def _log_likelihood(weights: np.ndarray, q: np.ndarray) -> float:
     return float(terms.sum(dtype=np.float64))
 
 
-def _row_loop(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray,
-              gathered: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(q (nnz,), ratio (nnz,), R @ phi (n_docs, K)) one document at a time (see the module doc).
-
-    theta, phi, weights in counts.dtype, as are the results. gathered: (nnz, K) phi[X.indices]
-    when phi is fixed across calls (cached by the caller), else None and each document's rows of
-    phi are gathered into a scratch block. q is floored at `_q_floor` only in the documents that
-    need it, after the fact: a check over all of q costs less than a floor per document.
-    """
-    X = counts.X
-    q = np.empty(X.nnz, counts.dtype)
-    ratio = np.empty(X.nnz, counts.dtype)
-    r_phi = np.zeros((X.shape[0], theta.shape[1]), counts.dtype)
-    with np.errstate(divide="ignore", invalid="ignore"):  # a q of 0 is redone below
-        _documents_e_step(counts, theta, phi, weights, gathered, counts.nonempty_rows, None, q, ratio, r_phi)
-    q_floor = _q_floor(counts.dtype)
-    if q.size and q.min() < q_floor:  # rare: no q(d, w) of benchmarks/topics.py's streams is
-        below = np.flatnonzero(q < q_floor)
-        docs = np.unique(np.searchsorted(X.indptr, below, side="right") - 1).tolist()
-        _documents_e_step(counts, theta, phi, weights, gathered, docs, q_floor, q, ratio, r_phi)
-    return q, ratio, r_phi
-
-
-def _documents_e_step(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray,
-                      gathered: np.ndarray | None, docs: list[int], q_floor: float | None,
-                      q: np.ndarray, ratio: np.ndarray, r_phi: np.ndarray) -> None:
-    """`_row_loop`'s loop: q, ratio and R @ phi of the documents `docs` written into the three
-    arrays, q floored at q_floor unless it is None."""
-    buffer = counts.block_buffer(theta.shape[1]) if gathered is None else None
-    bounds, row_words = counts.bounds, counts.row_words
-    take, dot, maximum, divide = phi.take, np.dot, np.maximum, np.divide
-    for d in docs:
-        start, stop = bounds[d], bounds[d + 1]
-        if gathered is None:
-            block = buffer[: stop - start]
-            take(row_words[d], axis=0, out=block, mode="clip")  # "raise" would buffer `out`
-        else:
-            block = gathered[start:stop]
-        q_d = q[start:stop]
-        r_d = ratio[start:stop]
-        dot(block, theta[d], out=q_d)
-        if q_floor is not None:
-            maximum(q_d, q_floor, out=q_d)
-        divide(weights[start:stop], q_d, out=r_d)
-        dot(r_d, block, out=r_phi[d])
-
-
-def _pairwise_dot(theta: np.ndarray, phi: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(nnz,) q = sum_z theta[rows, z] phi[cols, z], in chunks that stay in cache."""
-    q = np.empty(rows.size, theta.dtype)
-    chunk = max(512, 65536 // max(theta.shape[1], 1))
-    for start in range(0, rows.size, chunk):
-        stop = start + chunk
-        np.einsum("ij,ij->i", theta[rows[start:stop]], phi[cols[start:stop]], out=q[start:stop])
-    return q
-
-
-def _vectorised(counts: SparseCounts, theta: np.ndarray, phi: np.ndarray, weights: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The same triple as `_row_loop` for matrices of many short rows."""
-    q = _pairwise_dot(theta, phi, counts.rows, counts.X.indices)
-    np.maximum(q, _q_floor(q.dtype), out=q)
-    ratio = weights / q
-    return q, ratio, counts.ratio_matrix(ratio) @ phi
-
-
 def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndarray,
            need_words: bool = True, weights: np.ndarray | None = None, need_word_counts: bool = True
            ) -> ExpectedCounts:
@@ -235,20 +184,20 @@ def e_step(counts: SparseCounts | sp.csr_matrix, theta: np.ndarray, phi: np.ndar
     """
     if not isinstance(counts, SparseCounts):
         counts = SparseCounts(counts)
-    weights_c = counts.data if weights is None else counts.cast(weights)
-    kernel = _row_loop if counts.use_row_loop else _vectorised
+    by_word = counts.by_word
+    weights_by_word = by_word.data if weights is None else counts.cast(weights).take(by_word.position)
     theta_c = counts.cast(theta)
-    q, ratio, r_phi = kernel(counts, theta_c, counts.cast(phi), weights_c)
-    log_likelihood = _log_likelihood(weights_c, q)
+    q, ratio_by_word, r_phi, r_theta = e_step_by_word(by_word.colptr, by_word.rows, weights_by_word, theta_c,
+                                                      counts.cast(phi), _q_floor(counts.dtype), need_words)
+    log_likelihood = _log_likelihood(weights_by_word, q)
     n_dz = theta * r_phi
     if need_words:
-        r_theta = counts.ratio_matrix(ratio).T @ theta_c
         n_wz = phi * r_theta if need_word_counts else None
     else:
         r_theta = None
         n_wz = np.zeros((0, theta.shape[1]))
-    return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood, ratio=ratio, theta=theta_c, phi=phi,
-                          doc_factor=r_phi, word_factor=r_theta)
+    return ExpectedCounts(n_dz=n_dz, n_wz=n_wz, log_likelihood=log_likelihood, theta=theta_c, phi=phi,
+                          doc_factor=r_phi, word_factor=r_theta, ratio_by_word=(ratio_by_word, by_word))
 
 
 def with_word_counts(expected: ExpectedCounts) -> ExpectedCounts:
@@ -262,8 +211,11 @@ def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop
     """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
     ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
     stop = X.shape[0] if stop is None else stop
+    if expected.ratio is None:  # an E-step by word: its ratios in that order
+        values, by_word = expected.ratio_by_word
+        return expected.phi * rows_word_factor(by_word.colptr, by_word.rows, values, expected.theta, start, stop)
     first, last = X.indptr[start], X.indptr[stop]
-    R = sp.csr_matrix((expected.ratio[first:last], X.indices[first:last], X.indptr[start:stop + 1] - first),
+    R = sp.csr_matrix((expected.entry_ratios()[first:last], X.indices[first:last], X.indptr[start:stop + 1] - first),
                       shape=(stop - start, X.shape[1]))
     return expected.phi * (R.T @ expected.theta[start:stop])
 
@@ -289,7 +241,10 @@ def normalise_columns(counts: np.ndarray, overwrite: bool = False) -> np.ndarray
     """Columns scaled to sum to 1; an all-zero column stays zero (a topic with no mass).
     Entries below `_PARAMETER_FLOOR` become 0. overwrite: scale `counts` in place (the caller's
     own float64 array, not needed afterwards) instead of a new array."""
-    return _flush_tiny(rescale_columns(counts, overwrite))
+    counts = np.ascontiguousarray(counts, dtype=np.float64)
+    out = counts if overwrite else np.empty_like(counts)
+    normalise_columns_into(counts, _PARAMETER_FLOOR, out)
+    return out
 
 
 def rescale_columns(probabilities: np.ndarray, overwrite: bool = False) -> np.ndarray:
@@ -349,7 +304,8 @@ def _m_step(theta: np.ndarray, phi: np.ndarray, expected: ExpectedCounts, steps:
         return normalise_rows(expected.n_dz), normalise_columns(with_word_counts(expected).n_wz)
     theta_step, phi_step = steps
     return (normalise_rows(_raised(theta, expected.doc_factor, theta_step, 1)),
-            normalise_columns(_raised(phi, expected.word_factor, phi_step, 0), overwrite=True))
+            normalised_columns(np.ascontiguousarray(phi, dtype=np.float64), expected.word_factor, float(phi_step),
+                               _PARAMETER_FLOOR))
 
 
 def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
@@ -358,8 +314,7 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
 
     Plain EM (over_relaxed False): the history holds the log-likelihood of each E-step, i.e. of the
     parameters before each M-step; EM makes it non-decreasing. With fix_phi the M-step updates only
-    theta (the fold-in of new documents, step 2 of IpLSI); phi's rows of X's words are then
-    gathered once for all iterations when they fit in `_MAX_CACHED_ENTRIES`.
+    theta (the fold-in of new documents, step 2 of IpLSI).
 
     over_relaxed: at most max_iter E-steps; stops when the kept log-likelihood changes by less than tol relative
     (`converged`). Each step after an E-step is over-relaxed (Salakhutdinov & Roweis 2003: EM's
@@ -401,8 +356,6 @@ def run_em(X: sp.csr_matrix | SparseCounts, theta: np.ndarray, phi: np.ndarray, 
 def _run_plain_em(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float,
                   fix_phi: bool = False) -> EMRun:
     """EM without over-relaxation: every E-step recorded, the M-step EM's own."""
-    if fix_phi and counts_x.use_row_loop and counts_x.X.nnz * phi.shape[1] <= _MAX_CACHED_ENTRIES:
-        return _run_em_cached_phi(counts_x, theta, phi, max_iter, tol)
     history: list[float] = []
     counts = None
     for _ in range(max_iter):
@@ -416,44 +369,6 @@ def _run_plain_em(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, ma
     return EMRun(theta, phi, history, counts, len(history))
 
 
-def _run_em_cached_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
-                       ) -> EMRun:
-    """run_em(fix_phi=True) with phi[X.indices] gathered once: the same iterates, fewer gathers."""
-    X = counts_x.X
-    phi_c = counts_x.cast(phi)
-    gathered = phi_c.take(X.indices, axis=0)
-    history: list[float] = []
-    counts = None
-    for _ in range(max_iter):
-        theta_c = counts_x.cast(theta)
-        q, ratio, r_phi = _row_loop(counts_x, theta_c, phi_c, counts_x.data, gathered)
-        counts = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])),
-                                log_likelihood=_log_likelihood(counts_x.data, q), ratio=ratio, theta=theta_c, phi=phi)
-        history.append(counts.log_likelihood)
-        theta = normalise_rows(counts.n_dz)
-        if converged(history, tol):
-            break
-    return EMRun(theta, phi, history, counts, len(history))
-
-
-def _doc_log_likelihoods(counts: SparseCounts, weights: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(n_docs,) float64 sum_w f(d,w) log q(d,w) of each document (0 for an empty one); weights
-    and q in one precision, the logarithms and products in it as in `_log_likelihood`."""
-    terms = np.log(q)
-    np.multiply(terms, weights, out=terms)
-    out = np.zeros(counts.X.shape[0])
-    nonempty = counts.row_lengths > 0
-    if terms.size:
-        out[nonempty] = np.add.reduceat(terms, counts.X.indptr[:-1][nonempty], dtype=np.float64)
-    return out
-
-
-def _document_converged(previous, current, tol: float):
-    """A document's stopping rule: its log-likelihood changed by at most tol relative (`converged`);
-    previous, current: floats, or (n_docs,) arrays for one answer per document."""
-    return np.abs(current - previous) <= tol * np.maximum(np.abs(current), 1.0)
-
-
 def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int, tol: float
                       ) -> EMRun:
     """run_em(fix_phi=True). With phi fixed each document is its own EM problem: each takes its own
@@ -461,140 +376,20 @@ def _run_em_fixed_phi(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray
     _FOLD_IN_STEP_GROWTH after each kept step, at most _FOLD_IN_MAX_STEP) and keeps it only if its
     own log-likelihood did not decrease; a document that turns its step down stays where it was
     and takes the plain EM step next. A document stops after max_iter E-steps, when a kept step
-    changed its log-likelihood by at most tol relative, or when its plain step is turned down
-    (float32 rounding at convergence). history[i]: the sum over documents of each one's
-    log-likelihood after i + 1 E-steps (its last one once it stopped), non-decreasing.
-
-    Long documents (the row loop's path) are run one at a time, their rows of phi gathered once
-    and in cache for all their E-steps (`_fold_in_document`); short ones all together."""
-    if counts_x.use_row_loop:
-        theta, theta_c, ratio, r_phi, doc_histories = _fold_in_documents(counts_x, theta, counts_x.cast(phi),
-                                                                          max_iter, tol)
-    else:
-        theta, theta_c, ratio, r_phi, doc_histories = _fold_in_short_documents(counts_x, theta, phi, max_iter, tol)
+    changed its log-likelihood by at most tol relative (`converged`), or when its plain step is
+    turned down (float32 rounding at convergence). history[i]: the sum over documents of each
+    one's log-likelihood after i + 1 E-steps (its last one once it stopped), non-decreasing. The
+    documents run one at a time, their rows of phi gathered once for all their E-steps
+    (`keyplaces.topics.kernels.fold_in_documents`)."""
+    X = counts_x.X
+    floor = _FLOAT32_PARAMETER_FLOOR if counts_x.dtype == np.float32 else _PARAMETER_FLOOR
+    theta, theta_c, ratio, r_phi, doc_histories = fold_in_documents(
+        X.indptr, X.indices, counts_x.data, counts_x.cast(phi), np.ascontiguousarray(theta, dtype=np.float64),
+        max_iter, tol, _FOLD_IN_FIRST_STEP, _FOLD_IN_STEP_GROWTH, _FOLD_IN_MAX_STEP, _q_floor(counts_x.dtype), floor)
     history = doc_histories.sum(axis=1).tolist()
     expected = ExpectedCounts(n_dz=theta * r_phi, n_wz=np.zeros((0, theta.shape[1])), log_likelihood=history[-1],
                               ratio=ratio, theta=theta_c, phi=phi, doc_factor=r_phi)
     return EMRun(normalise_rows(expected.n_dz), phi, history, expected, len(history))
-
-
-def _fold_in_documents(counts_x: SparseCounts, theta: np.ndarray, phi_c: np.ndarray, max_iter: int, tol: float):
-    """`_run_em_fixed_phi` one document at a time. theta: (n_docs, K) float64 start; phi_c:
-    (n_words, K) in counts_x.dtype. Returns (theta (n_docs, K) float64, theta_c (n_docs, K), ratio
-    (nnz,), R @ phi (n_docs, K)) of each document's last kept E-step (the last three in
-    counts_x.dtype) and (E-steps, n_docs) float64 log-likelihoods, each document's after each
-    E-step (its last one repeated once it stopped; 0 for an empty document)."""
-    X = counts_x.X
-    n_docs = X.shape[0]
-    theta = theta.copy()
-    theta_c = counts_x.cast(theta)
-    ratio = np.empty(X.nnz, counts_x.dtype)
-    r_phi = np.zeros(theta.shape, counts_x.dtype)
-    block_buffer = counts_x.block_buffer(theta.shape[1])
-    histories = np.zeros((max_iter, n_docs))
-    n_e_steps = 1
-    for d in counts_x.nonempty_rows:
-        start, stop = counts_x.bounds[d], counts_x.bounds[d + 1]
-        block = block_buffer[: stop - start]
-        phi_c.take(counts_x.row_words[d], axis=0, out=block, mode="clip")
-        kept_state, doc_history = _fold_in_document(block, counts_x.data[start:stop], theta[d], max_iter, tol)
-        theta[d], theta_c[d], ratio[start:stop], r_phi[d] = kept_state
-        histories[: len(doc_history), d] = doc_history
-        histories[len(doc_history):, d] = doc_history[-1]
-        n_e_steps = max(n_e_steps, len(doc_history))
-    return theta, theta_c, ratio, r_phi, histories[:n_e_steps]
-
-
-def _document_e_step(block: np.ndarray, weights: np.ndarray, theta: np.ndarray, q_floor: float):
-    """One document's E-step with its rows of phi gathered: block (n_d, K), weights (n_d,) and
-    theta (K,) float64. Returns ((theta, theta_c (K,), ratio (n_d,), R @ phi (K,)), log-likelihood);
-    theta_c, ratio and R @ phi in block's precision."""
-    theta_c = _cast_vector(theta, block.dtype)
-    q = block @ theta_c
-    np.maximum(q, q_floor, out=q)
-    ratio = weights / q
-    log_likelihood = float(np.dot(weights, np.log(q)))  # a float32 sum over one document: ~1e-3 nats
-    return (theta, theta_c, ratio, ratio @ block), log_likelihood
-
-
-def _fold_in_document(block: np.ndarray, weights: np.ndarray, theta: np.ndarray, max_iter: int, tol: float):
-    """Over-relaxed EM for one document's p(z|d) with phi fixed (see `_run_em_fixed_phi`). block:
-    (n_d, K) its rows of phi; weights: (n_d,) its counts, both in the E-step's precision; theta:
-    (K,) float64 start. Returns (the kept E-step's (theta, theta_c, ratio, R @ phi), log-likelihood
-    after each E-step)."""
-    q_floor = _q_floor(block.dtype)
-    kept, log_likelihood = _document_e_step(block, weights, theta, q_floor)
-    history = [log_likelihood]
-    step = _FOLD_IN_FIRST_STEP
-    while len(history) < max_iter:
-        trial, trial_log_likelihood = _document_e_step(block, weights, _relaxed_theta(kept[0], kept[3], step),
-                                                       q_floor)
-        if trial_log_likelihood >= log_likelihood:
-            done = _document_converged(log_likelihood, trial_log_likelihood, tol)
-            kept, log_likelihood = trial, trial_log_likelihood
-            step = min(step * _FOLD_IN_STEP_GROWTH, _FOLD_IN_MAX_STEP)
-        else:
-            done, step = step == 1.0, 1.0
-        history.append(log_likelihood)
-        if done:
-            break
-    return kept, history
-
-
-def _cast_vector(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """A (K,) float64 vector of parameters for one document's products: a copy in dtype, entries
-    below `_FLOAT32_PARAMETER_FLOOR` (float32) or `_PARAMETER_FLOOR` (float64) set to 0, so that
-    no product is subnormal."""
-    out = values.astype(dtype)
-    out[out < (_FLOAT32_PARAMETER_FLOOR if dtype == np.float32 else _PARAMETER_FLOOR)] = 0.0
-    return out
-
-
-def _relaxed_theta(theta: np.ndarray, factor: np.ndarray, step: float) -> np.ndarray:
-    """One document's over-relaxed update: (K,) float64 theta * factor^step normalised, the
-    arithmetic of `_raised` and `normalise_rows` on one row without the flush of tiny entries
-    (the E-step's float32 cast drops them, and the returned p(z|d) is flushed)."""
-    largest = factor.max()
-    out = np.divide(factor, largest if largest > 0 else 1.0, dtype=np.float64)
-    np.power(out, step, out=out)
-    out *= theta
-    total = out.sum()
-    if total > 0:
-        out /= total
-    else:
-        out[:] = 1.0 / out.size
-    return out
-
-
-def _fold_in_short_documents(counts_x: SparseCounts, theta: np.ndarray, phi: np.ndarray, max_iter: int,
-                             tol: float):
-    """`_fold_in_documents` for a matrix of short rows: every E-step over all documents at once
-    (vectorised), a document that stopped keeping its state."""
-    X = counts_x.X
-    phi_c = counts_x.cast(phi)
-
-    def kernel(theta_now: np.ndarray):
-        theta_c = counts_x.cast(theta_now)
-        q, ratio, r_phi = _vectorised(counts_x, theta_c, phi_c, counts_x.data)
-        return theta_c, q, ratio, r_phi, _doc_log_likelihoods(counts_x, counts_x.data, q)
-
-    theta = theta.copy()
-    theta_c, q, ratio, r_phi, doc_ll = kernel(theta)
-    histories = [doc_ll.copy()]
-    steps = np.full(X.shape[0], _FOLD_IN_FIRST_STEP)
-    active = counts_x.row_lengths > 0
-    while len(histories) < max_iter and active.any():
-        theta_try = normalise_rows(_raised(theta, r_phi, steps[:, None], 1))
-        theta_c_try, _, ratio_try, r_phi_try, doc_ll_try = kernel(theta_try)
-        kept = active & (doc_ll_try >= doc_ll)
-        active &= ~((kept & _document_converged(doc_ll, doc_ll_try, tol)) | (~kept & (steps == 1.0)))
-        theta[kept], theta_c[kept], r_phi[kept], doc_ll[kept] = (
-            theta_try[kept], theta_c_try[kept], r_phi_try[kept], doc_ll_try[kept])
-        kept_entries = np.repeat(kept, counts_x.row_lengths)
-        ratio[kept_entries] = ratio_try[kept_entries]
-        steps = np.where(kept, np.minimum(steps * _FOLD_IN_STEP_GROWTH, _FOLD_IN_MAX_STEP), 1.0)
-        histories.append(doc_ll.copy())
-    return theta, theta_c, ratio, r_phi, np.array(histories)
 
 
 def fold_in_words(X: sp.csr_matrix | SparseCounts, p_d_z: np.ndarray, p_z_w: np.ndarray, max_iter: int,

@@ -147,6 +147,7 @@ class IncrementalPLSI(BufferedWindowModel):
         self.over_relaxed = over_relaxed
         self.seed = seed
         self._init_buffer()
+        self._window_counts: SparseCounts | None = None  # X_'s, while its by-word order can be carried on
 
     def _counts(self, X: sp.csr_matrix) -> SparseCounts:
         """X with its E-step structure, products in `precision` (float32 or float64)."""
@@ -168,6 +169,7 @@ class IncrementalPLSI(BufferedWindowModel):
         self._pending = [remap(X) for X in self._pending]
         if self.is_fitted:
             self.X_ = remap(self.X_)
+            self._window_counts = None
             phi = np.zeros((update.n_words_old, self.n_topics))
             phi[: self.p_w_z_.shape[0]] = self.p_w_z_
             phi = np.asarray(gamma @ phi)
@@ -211,8 +213,10 @@ class IncrementalPLSI(BufferedWindowModel):
 
     def _initial_fit(self, X: sp.csr_matrix, ids: np.ndarray) -> dict:
         theta, phi = random_start(X, self.n_topics, np.random.default_rng(self.seed))
-        theta, phi, history, last, _ = run_em(self._counts(X), theta, phi, self.init_max_iter, self.init_tol)
+        counts = self._counts(X)
+        theta, phi, history, last, _ = run_em(counts, theta, phi, self.init_max_iter, self.init_tol)
         self.X_, self.doc_ids_, self.p_z_d_, self.p_w_z_ = X, ids, theta, phi
+        self._window_counts = counts
         self._last_window_e_step = _KeptEStep(last, X)
         self.window_start_ = 0
         self.log_likelihood_: list[float] = []
@@ -268,7 +272,7 @@ class IncrementalPLSI(BufferedWindowModel):
             n_dz[X_old.shape[0]:] += words_block.n_dz
             n_wz[new_word_ids] += words_block.n_wz
         X_window = _stacked(X_old, X_batch)
-        window_counts = self._counts(X_window)
+        window_counts = self._next_window_counts(X_window, n_removed, X_batch)
         clock.append(time.process_time())
         theta, phi, history, last, window_e_steps = run_em(
             window_counts, normalise_rows(n_dz), normalise_columns(n_wz, overwrite=True), self.window_max_iter,
@@ -276,6 +280,7 @@ class IncrementalPLSI(BufferedWindowModel):
         clock.append(time.process_time())
 
         self.X_, self.p_z_d_, self.p_w_z_ = X_window, theta, phi
+        self._window_counts = window_counts
         self._last_window_e_step = _KeptEStep(last, X_window)
         self.doc_ids_ = np.concatenate([self.doc_ids_[n_removed:], ids])
         self.window_start_ += n_removed
@@ -286,6 +291,15 @@ class IncrementalPLSI(BufferedWindowModel):
                 "n_new_words": int(new_word_ids.size), "fold_in_iterations": len(fold_history),
                 "word_iterations": word_iterations, "em_history": history, "window_e_steps": window_e_steps,
                 "step_cpu_seconds": np.diff(clock).tolist()}
+
+    def _next_window_counts(self, X_window: sp.csr_matrix, n_removed: int, X_batch: sp.csr_matrix) -> SparseCounts:
+        """The E-step structure of the new window [X_[n_removed:]; X_batch]: its by-word order merged
+        from the last window's (`SparseCounts.stacked_by_word`), or transposed anew after a
+        vocabulary remap."""
+        counts = SparseCounts(X_window, np.dtype(self.precision))
+        if self._window_counts is not None:
+            counts.by_word = self._window_counts.stacked_by_word(n_removed, self._counts(X_batch), X_window.shape[1])
+        return counts
 
     def _kept_old_block(self, kept: _KeptEStep, n_removed: int, old_words: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray]:

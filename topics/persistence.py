@@ -44,7 +44,7 @@ def topic_model_state_arrays(model: IncrementalPLSI) -> tuple[dict[str, np.ndarr
 
 def _kept_e_step_arrays(kept: _KeptEStep, save_counts: bool) -> dict[str, np.ndarray]:
     expected = kept.expected
-    arrays = {"kept_n_dz": expected.n_dz, "kept_n_wz": expected.n_wz, "kept_ratio": expected.ratio,
+    arrays = {"kept_n_dz": expected.n_dz, "kept_n_wz": expected.n_wz, "kept_ratio": expected.entry_ratios(),
               "kept_theta": expected.theta, "kept_phi": expected.phi, "kept_log_likelihood":
               np.array([expected.log_likelihood])}
     if save_counts:
@@ -98,4 +98,5 @@ def restore_topic_model(model: IncrementalPLSI, arrays: StateArrays, meta: dict)
         model.log_likelihood_ = [float(v) for v in meta["log_likelihood"]]
         model.updates_ = [dict(u) for u in meta["updates"]]
         model._last_window_e_step = _restore_kept_e_step(model, arrays, meta)
+    model._window_counts = None
     return model
