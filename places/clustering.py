@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import logging
 
+import numba
 import numpy as np
 from sklearn.cluster import HDBSCAN
 from sklearn.neighbors import KDTree
@@ -45,7 +46,6 @@ logger = logging.getLogger(__name__)
 NOISE = -1
 BRUTE_FROM_DIMENSION = 20  # the brute path pays from here (500 documents, one thread)
 _KD_LEAF_SIZE = 40         # HDBSCAN's default leaf_size
-_BLOCK_ROWS = 64           # 256 KB blocks of a 500-document window's distance rows
 
 
 def hdbscan_labels(X: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
@@ -104,29 +104,43 @@ def _reachability_rows(X: np.ndarray, min_samples: int) -> tuple[np.ndarray, np.
     Computed on squared distances with one square root at the end: the square root is monotone, so
     the k-th smallest of a row and the maximum commute with it, and the clip at 0 is the maximum with
     the (non-negative) squared core distance: the same numbers as the three steps. After the product,
-    `_BLOCK_ROWS` rows at a time, so that a block's passes stay in cache (the whole matrix and a
-    partitioned copy do not)."""
-    n = X.shape[0]
+    one compiled pass per row (`_reachability_from_products`)."""
     squared_norms = np.einsum("ij,ij->i", X, X)
-    squared = X @ X.T
-    squared_core = np.empty(n)
-    scratch = np.empty((min(_BLOCK_ROWS, n), n))
-    kth = min_samples - 1
-    for start in range(0, n, _BLOCK_ROWS):
-        rows = squared[start:start + _BLOCK_ROWS]
-        m = rows.shape[0]
-        rows *= -2
-        rows += squared_norms[start:start + m, np.newaxis]
-        rows += squared_norms[np.newaxis, :]
-        np.fill_diagonal(rows[:, start:start + m], 0)
-        partitioned = scratch[:m]
-        np.copyto(partitioned, rows)
-        partitioned.partition(kth, axis=1)
-        core = np.maximum(partitioned[:, kth], 0)
-        squared_core[start:start + m] = core
-        np.maximum(rows, core[:, np.newaxis], out=rows)
-        np.sqrt(rows, out=rows)
-    return squared, np.sqrt(squared_core)
+    products = X @ X.T
+    core = _reachability_from_products(products, squared_norms, min_samples - 1)
+    return products, core
+
+
+@numba.njit(cache=True)
+def _reachability_from_products(rows, squared_norms, kth):
+    """In place: rows (n, n) X X^T becomes sqrt(max(d2_ij, core2_i)) with d2_ij = -2 g_ij + |x_i|^2 +
+    |x_j|^2 (0 on the diagonal; the same operations in the same order as euclidean_distances) and
+    core2_i the kth smallest (0-based) of row i's d2, floored at 0. Returns (n,) sqrt(core2)."""
+    n = rows.shape[0]
+    core = np.empty(n)
+    smallest = np.empty(kth + 1)
+    for i in range(n):
+        for j in range(n):
+            rows[i, j] = rows[i, j] * -2.0 + squared_norms[i] + squared_norms[j]
+        rows[i, i] = 0.0
+        # the kth smallest: the (kth + 1) smallest kept sorted by insertion
+        count = 0
+        for j in range(n):
+            value = rows[i, j]
+            if count <= kth:
+                count += 1
+            elif value >= smallest[kth]:
+                continue
+            k = count - 1
+            while k > 0 and smallest[k - 1] > value:
+                smallest[k] = smallest[k - 1]
+                k -= 1
+            smallest[k] = value
+        squared_core = max(smallest[kth], 0.0)
+        core[i] = np.sqrt(squared_core)
+        for j in range(n):
+            rows[i, j] = np.sqrt(max(rows[i, j], squared_core))
+    return core
 
 
 def _mutual_reachability(X: np.ndarray, min_samples: int) -> np.ndarray:
@@ -139,31 +153,39 @@ def _prim_mst(rows: np.ndarray, core: np.ndarray) -> np.ndarray:
     """(n - 1,) MST_edge_dtype edges of the mutual reachability max(rows[i, j], core[j]) in the order
     and with the endpoints scikit-learn's mst_from_mutual_reachability gives them: the nodes in the
     order Prim's algorithm adds them from node 0 (the first index wins a tie), each edge from the
-    node added before it.
+    node added before it."""
+    order, weights = _prim_order(rows, core)
+    edges = np.empty(rows.shape[0] - 1, dtype=MST_edge_dtype)
+    edges["current_node"], edges["next_node"] = order[:-1], order[1:]
+    edges["distance"] = weights
+    return edges
 
-    `key` holds each node's least reachability from the tree, +inf once it is in the tree: the
-    minimum with the added node's row, then the maximum with `floor` (core[j], +inf in the tree) -
-    max(min(key, row), c) = min(key, max(row, c)) as key >= c already - two plain ufuncs a step."""
+
+@numba.njit(cache=True)
+def _prim_order(rows, core):
+    """Prim's algorithm on max(rows[i, j], core[j]): (n,) the nodes in the order added, (n - 1,) the
+    weight of each one's edge. `key` holds each node's least reachability from the tree, and
+    `floor` core[j] (+inf once j is in the tree): max(min(key, row), floor) = min(key, max(row,
+    core)) as key >= core already."""
     n = rows.shape[0]
     key = np.full(n, np.inf)
     floor = core.copy()
     floor[0] = np.inf
-    order, weights = [0], []
-    minimum, maximum, inf = np.minimum, np.maximum, np.inf
-    row_of = list(rows)
+    order = np.zeros(n, np.int64)
+    weights = np.empty(max(n - 1, 0))
     current = 0
-    for _ in range(n - 1):
-        minimum(key, row_of[current], out=key)
-        maximum(key, floor, out=key)
-        current = key.argmin()
-        weights.append(key[current])
-        floor[current] = inf
-        order.append(current)
-    order = np.fromiter(order, np.int64, n)
-    edges = np.empty(n - 1, dtype=MST_edge_dtype)
-    edges["current_node"], edges["next_node"] = order[:-1], order[1:]
-    edges["distance"] = np.fromiter(weights, np.float64, n - 1)
-    return edges
+    for step in range(n - 1):
+        best, best_j = np.inf, 0
+        for j in range(n):
+            value = max(min(key[j], rows[current, j]), floor[j])
+            key[j] = value
+            if value < best:
+                best, best_j = value, j
+        current = best_j
+        weights[step] = key[current]
+        floor[current] = np.inf
+        order[step + 1] = current
+    return order, weights
 
 
 def _excess_of_mass_labels(condensed: np.ndarray, n: int) -> np.ndarray:
