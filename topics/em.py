@@ -211,7 +211,7 @@ def word_counts(X: sp.csr_matrix, expected: ExpectedCounts, start: int = 0, stop
     """(n_words, K) float64 n(w,z) of the documents start:stop of X, from an E-step `expected` that
     ran on X (its ratio, theta and phi): phi * (R[start:stop].T @ theta[start:stop]), no new E-step."""
     stop = X.shape[0] if stop is None else stop
-    if expected.ratio is None:  # an E-step by word: its ratios in that order
+    if expected.ratio_by_word is not None:
         values, by_word = expected.ratio_by_word
         return expected.phi * rows_word_factor(by_word.colptr, by_word.rows, values, expected.theta, start, stop)
     first, last = X.indptr[start], X.indptr[stop]

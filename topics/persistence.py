@@ -60,12 +60,14 @@ def _restore_kept_e_step(model: IncrementalPLSI, arrays: StateArrays, meta: dict
     K = model.n_topics
     X = model.X_ if meta["kept_e_step"].get("counts_are_window") else arrays.csr("kept_X")
     dtype = np.dtype(model.precision)
+    ratio = arrays.get("kept_ratio", dtype, (X.nnz,))
+    by_word = model._counts(X).by_word  # as the E-step held its ratios, so that word counts add up the same
     expected = ExpectedCounts(
         n_dz=arrays.get("kept_n_dz", np.float64, (X.shape[0], K)),
         n_wz=arrays.get("kept_n_wz", np.float64, (X.shape[1], K)),
         log_likelihood=float(arrays.get("kept_log_likelihood", np.float64, (1,))[0]),
-        ratio=arrays.get("kept_ratio", dtype, (X.nnz,)), theta=arrays.get("kept_theta", dtype, (X.shape[0], K)),
-        phi=arrays.get("kept_phi", np.float64, (X.shape[1], K)))
+        ratio=ratio, theta=arrays.get("kept_theta", dtype, (X.shape[0], K)),
+        phi=arrays.get("kept_phi", np.float64, (X.shape[1], K)), ratio_by_word=(ratio.take(by_word.position), by_word))
     gamma = arrays.csr("kept_gamma") if meta["kept_e_step"]["remapped"] else None
     if gamma is not None and (gamma.shape[0] != model.n_words_ or gamma.shape[1] != X.shape[1]):
         raise arrays.error(f"topic model: the kept E-step's vocabulary remap has shape {gamma.shape}, "
