@@ -104,8 +104,9 @@ class ExpectedCounts:
 
 class ByWord(NamedTuple):
     """A CSR matrix's entries in CSC order (word by word, documents ascending within a word):
-    colptr (n_words + 1,) and rows (nnz,) int64, its CSC structure; position (nnz,) int64 the CSR
-    index of each entry; data (nnz,) the counts in that order, in the E-step's precision."""
+    colptr (n_words + 1,) int64 and rows (nnz,), its CSC structure; position (nnz,) the CSR index of
+    each entry (both int32 unless the matrix is too large); data (nnz,) the counts in that order, in
+    the E-step's precision."""
 
     colptr: np.ndarray
     rows: np.ndarray
@@ -135,8 +136,9 @@ class SparseCounts:
         """X's entries word by word, the order of the E-step's loop (`e_step_by_word`); given to the
         constructor when it is known (a sliding window's, `stacked_by_word`), else transposed."""
         X = self.X
-        T = sp.csr_matrix((np.arange(X.nnz), X.indices, X.indptr), shape=X.shape).tocsc()
-        return ByWord(colptr=T.indptr.astype(np.int64), rows=T.indices.astype(np.int64), position=T.data,
+        index = np.int32 if X.nnz < np.iinfo(np.int32).max // 2 else np.int64  # room for a window's growth
+        T = sp.csr_matrix((np.arange(X.nnz, dtype=index), X.indices, X.indptr), shape=X.shape).tocsc()
+        return ByWord(colptr=T.indptr.astype(np.int64), rows=T.indices.astype(index), position=T.data,
                       data=self.data.take(T.data))
 
     def stacked_by_word(self, n_removed: int, batch: SparseCounts, n_words: int) -> ByWord:

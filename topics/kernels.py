@@ -116,8 +116,8 @@ def merged_by_word(colptr, rows, position, data, n_rows, n_removed, n_words, bat
     for w in range(n_words):
         new_colptr[w + 1] += new_colptr[w]
     nnz = new_colptr[n_words]
-    new_rows = np.empty(nnz, np.int64)
-    new_position = np.empty(nnz, np.int64)
+    new_rows = np.empty(nnz, rows.dtype)
+    new_position = np.empty(nnz, position.dtype)
     new_data = np.empty(nnz, data.dtype)
     fill = new_colptr[:n_words].copy()
     for w in range(n_old_words):
