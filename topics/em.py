@@ -75,9 +75,9 @@ class ExpectedCounts:
     """Expected counts of one E-step. n_dz: (n_docs, K) float64; n_wz: (n_words, K) float64 ((0, K)
     when the E-step skipped the words, None until `with_word_counts` when it formed only their
     factor); log_likelihood: sum f(d,w) log q(d,w) under the parameters
-    the E-step was run with. ratio: (nnz,) f(d,w) / q(d,w) on X's entries in CSR order (`entry_ratios`;
-    an E-step by word leaves it None and keeps ratio_by_word: (its values in by-word order, the
-    ByWord of X), put in CSR order only when asked for); theta: (n_docs, K)
+    the E-step was run with. f(d,w) / q(d,w) on X's entries: ratio (nnz,) in CSR order, or (an E-step
+    by word) ratio_by_word: (those values in by-word order, X's ByWord), `entry_ratios` putting them
+    in CSR order when asked; theta: (n_docs, K)
     and phi: (n_words, K) those parameters (theta in the products' precision), kept so that the word
     counts of any rows can be formed later without another E-step (`word_counts`). doc_factor:
     (n_docs, K) R @ phi and word_factor: (n_words, K) R.T @ theta (None without the words), in the

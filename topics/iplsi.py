@@ -296,10 +296,10 @@ class IncrementalPLSI(BufferedWindowModel):
         """The E-step structure of the new window [X_[n_removed:]; X_batch]: its by-word order merged
         from the last window's (`SparseCounts.stacked_by_word`), or transposed anew after a
         vocabulary remap."""
-        counts = SparseCounts(X_window, np.dtype(self.precision))
+        by_word = None
         if self._window_counts is not None:
-            counts.by_word = self._window_counts.stacked_by_word(n_removed, self._counts(X_batch), X_window.shape[1])
-        return counts
+            by_word = self._window_counts.stacked_by_word(n_removed, self._counts(X_batch), X_window.shape[1])
+        return SparseCounts(X_window, np.dtype(self.precision), by_word)
 
     def _kept_old_block(self, kept: _KeptEStep, n_removed: int, old_words: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray]:
