@@ -53,7 +53,7 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 
 # Columns in table order; the timing ones differ between runs of the same job.
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
-           "places_covered", "places", "ari", "nmi", "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision",
+           "places_covered", "places", "visits_covered", "visits", "ari", "nmi", "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision",
            "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m",
            "ate_optimised_m", "kitti_t_err_percent", "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
@@ -204,6 +204,10 @@ def selection_figures(selected: np.ndarray, n_frames: int, gt_poses: np.ndarray 
         places = np.unique(labels[labels >= 0])
         out["places"] = int(len(places))
         out["places_covered"] = int(len(np.intersect1d(places, labels[selected]))) if len(selected) else 0
+        from keyplaces.evaluation import visits_with_selection
+
+        visits = visits_with_selection(labels, selected)
+        out["visits"], out["visits_covered"] = visits["visits"], visits["with_selected"]
     return out
 
 
@@ -396,7 +400,8 @@ def run_bench(sequences: list[str], configuration_names: list[str], out_dir: str
     return rows
 
 
-SPREAD_COLUMNS = ("kept_percent", "ari", "nmi", "ari_in_view", "loop_precision", "loop_recall", "ate_optimised_m")
+SPREAD_COLUMNS = ("kept_percent", "visits_covered", "ari", "nmi", "ari_in_view", "loop_precision", "loop_recall",
+                  "ate_optimised_m")
 
 
 def over_world_seeds(rows: list[dict]) -> list[dict]:
@@ -458,6 +463,7 @@ def bench_table(rows: list[dict]):
     table = Table(title="keyplaces bench")
     headers = [("sequence", "sequence"), ("configuration", "configuration"), ("key_places", "key-places"),
                ("kept_percent", "kept %"), ("coverage_percent", "coverage %"), ("places_covered", "places"),
+               ("visits_covered", "visits"),
                ("ari", "ARI"), ("nmi", "NMI"), ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
                ("loop_recall", "loop rec"),
                ("pr_average_precision", "PR AP"), ("ate_optimised_m", "ATE opt m"),

@@ -18,7 +18,13 @@ from keyplaces.config import KeyplacesConfig, dump_config
 from keyplaces.errors import StateFileError
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import contact_sheet as place_contact_sheet
-from keyplaces.evaluation import EvaluationError, absolute_trajectory_error, revisit_ground_truth, segmentation_scores
+from keyplaces.evaluation import (
+    EvaluationError,
+    absolute_trajectory_error,
+    revisit_ground_truth,
+    segmentation_scores,
+    visits_with_selection,
+)
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
@@ -263,6 +269,9 @@ def evaluate_against_ground_truth(seq: Sequence, system: MappingSystem, odometry
     if seq.gt_place_labels is not None:
         labels = system.frame_place_labels(np.arange(len(seq)))
         out["segmentation"] = segmentation_scores(labels, seq.gt_place_labels)
+        # a key-place on every visit of every place (each area on each lap): visits holding a representative frame
+        out["place_visits"] = visits_with_selection(seq.gt_place_labels,
+                                                    [r.keyplace.representative_id for r in system.keyplaces_])
         if seq.gt_view_labels is not None:
             out["segmentation_in_view"] = segmentation_scores(labels, seq.gt_view_labels)
             # What a segmentation that follows the view exactly scores against the area the camera is in.

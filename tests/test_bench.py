@@ -45,6 +45,7 @@ def test_selection_figures_count_places_covered():
     figures = selection_figures(np.array([5, 30, 35]), 100, straight_line(100), labels, 5.0, 45.0)
     assert figures["key_places"] == 3 and figures["kept_percent"] == 3.0
     assert figures["places"] == 4 and figures["places_covered"] == 2
+    assert figures["visits"] == 4 and figures["visits_covered"] == 2
 
 
 def test_unavailable_configurations_are_marked_and_derived_ones_share_their_run(tmp_path):

@@ -8,7 +8,7 @@ from keyplaces.evaluation import (EvaluationError, absolute_trajectory_error, al
                                   associate_by_index, associate_by_timestamp, kept_percent,
                                   kitti_odometry_error, pr_from_candidates, pr_from_similarity,
                                   precision_recall, relative_pose_error, revisit_ground_truth,
-                                  segmentation_scores, umeyama)
+                                  segmentation_scores, umeyama, visits_with_selection)
 from keyplaces.evaluation.alignment import Alignment, AlignmentKind
 
 
@@ -279,6 +279,16 @@ def test_segmentation_scores_and_sparsity():
     assert kept_percent(9, 1250) == pytest.approx(0.72)
     with pytest.raises(EvaluationError):
         kept_percent(3, 2)
+
+
+def test_visits_with_a_selected_frame_count_each_lap_of_a_place():
+    # place 0 visited twice, place 1 twice (an unlabelled gap between), frames 2 and 25 selected
+    truth = np.array([0] * 10 + [1] * 10 + [0] * 10 + [-1] * 3 + [1] * 5)
+    got = visits_with_selection(truth, np.array([25, 2]))
+    assert got == {"visits": 4, "with_selected": 2, "missed": [[1, 10, 19], [1, 33, 37]]}
+    assert visits_with_selection(truth, np.array([], dtype=int))["with_selected"] == 0
+    with pytest.raises(EvaluationError, match="outside the 38 labelled frames"):
+        visits_with_selection(truth, np.array([38]))
 
 
 def test_bad_inputs_raise_clear_errors():

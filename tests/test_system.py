@@ -59,6 +59,17 @@ def test_segmentation_is_scored_against_both_label_sets_and_their_bound(small_ru
     assert 0.3 < gt["segmentation_view_bound"]["ari"] < 1.0
 
 
+def test_place_visits_count_the_laps_of_each_area_holding_a_representative_frame(small_run):
+    out, summary = small_run
+    labels = SyntheticSequence(SyntheticConfig(**SMALL_WORLD["synthetic"])).gt_place_labels
+    representatives = {r["representative_frame"] for r in json.loads((out / "keyplaces.json").read_text())["key_places"]}
+    runs = np.split(np.arange(len(labels)), np.flatnonzero(np.diff(labels)) + 1)
+    visits = summary["ground_truth"]["place_visits"]
+    assert visits["visits"] == len(runs)
+    assert visits["with_selected"] == sum(bool(representatives & set(run.tolist())) for run in runs)
+    assert visits["with_selected"] + len(visits["missed"]) == visits["visits"]
+
+
 def test_frame_places_csv_holds_the_labels_the_segmentation_was_scored_on(small_run):
     out, summary = small_run
     table = np.loadtxt(out / "frame_places.csv", delimiter=",", skiprows=1)

@@ -14,7 +14,7 @@ from keyplaces.evaluation.precision_recall import (PrecisionRecall, precision_re
                                                    pr_from_similarity)
 from keyplaces.evaluation.revisits import RevisitGroundTruth, revisit_ground_truth
 from keyplaces.evaluation.rpe import DeltaUnit, RpeResult, relative_pose_error
-from keyplaces.evaluation.segmentation import kept_percent, segmentation_scores
+from keyplaces.evaluation.segmentation import kept_percent, segmentation_scores, visits_with_selection
 from keyplaces.evaluation.statistics import ErrorStatistics
 
 __all__ = [
@@ -22,5 +22,5 @@ __all__ = [
     "EvaluationError", "KittiOdometryResult", "PrecisionRecall", "RevisitGroundTruth", "RpeResult",
     "absolute_trajectory_error", "align_trajectory", "associate_by_index", "associate_by_timestamp",
     "kept_percent", "kitti_odometry_error", "pr_from_candidates", "pr_from_similarity", "precision_recall",
-    "relative_pose_error", "revisit_ground_truth", "segmentation_scores", "umeyama",
+    "relative_pose_error", "revisit_ground_truth", "segmentation_scores", "umeyama", "visits_with_selection",
 ]

@@ -129,10 +129,14 @@ def run_summary_table(summary: dict) -> Table:
 def segmentation_rows(truth: dict) -> list[tuple[str, str]]:
     """(label, "ARI / NMI") rows of a summary's ground-truth segmentation scores: against the place
     the camera is in, and where the sequence has view labels, against the area in view and the
-    view labels' own score against the camera's area (what a segmentation that follows the view exactly gets)."""
+    view labels' own score against the camera's area (what a segmentation that follows the view exactly gets);
+    then how many visits of the places hold a key-place."""
     rows = []
     for key, name in (("segmentation", "segmentation ARI / NMI"), ("segmentation_in_view", "  against the area in view"),
                       ("segmentation_view_bound", "  the view labels themselves")):
         if truth.get(key):
             rows.append((name, f"{truth[key]['ari']:.3f} / {truth[key]['nmi']:.3f}"))
+    visits = truth.get("place_visits")
+    if visits:
+        rows.append(("place visits with a key-place", f"{visits['with_selected']} / {visits['visits']}"))
     return rows

@@ -26,6 +26,30 @@ def segmentation_scores(predicted: np.ndarray, truth: np.ndarray, ignore_truth_l
             "frames": int(keep.sum())}
 
 
+def visits_with_selection(truth: np.ndarray, selected: np.ndarray, ignore_truth_label: int | None = -1) -> dict:
+    """How many visits of the ground-truth places hold a selected frame. A visit is a maximal run of
+    consecutive frames with one label (frames labelled `ignore_truth_label` belong to none), so a
+    place seen on three laps has three. Returns {"visits", "with_selected", "missed": [[label,
+    first frame, last frame], ...]}."""
+    truth = np.asarray(truth).reshape(-1)
+    starts = np.flatnonzero(np.concatenate([[True], truth[1:] != truth[:-1]]))
+    stops = np.concatenate([starts[1:], [truth.size]])
+    selected = np.sort(np.asarray(selected, dtype=np.int64).reshape(-1))
+    if selected.size and (selected[0] < 0 or selected[-1] >= truth.size):
+        raise EvaluationError(f"selected frames span {selected[0]}..{selected[-1]}, outside the "
+                              f"{truth.size} labelled frames")
+    visits, covered, missed = 0, 0, []
+    for start, stop in zip(starts.tolist(), stops.tolist()):
+        if ignore_truth_label is not None and truth[start] == ignore_truth_label:
+            continue
+        visits += 1
+        if np.searchsorted(selected, stop) > np.searchsorted(selected, start):
+            covered += 1
+        else:
+            missed.append([int(truth[start]), start, stop - 1])
+    return {"visits": visits, "with_selected": covered, "missed": missed}
+
+
 def kept_percent(n_kept: int, n_frames: int) -> float:
     """Sparsity as the paper's Table I gives it: kept images as a percentage of the stream."""
     if n_frames <= 0 or not 0 <= n_kept <= n_frames:
