@@ -44,8 +44,8 @@ def discovery_state_arrays(discovery: PlaceDiscovery) -> tuple[dict[str, np.ndar
     d = discovery
     arrays, keyplace_meta = keyplaces_state_arrays(d.key_places_)
     arrays.update({
-        "selected_members": np.array(sorted(d._selected_members), np.int64),
         "selected_label": np.array(list(d._selected_label.items()), np.int64).reshape(-1, 2),
+        "open_key_places": np.array(sorted(d._open_key_places), np.int64),
         "carried_label": np.array(list(d._carried_label.items()), np.int64).reshape(-1, 2),
         "seen": np.array(d._seen, np.int64),
     })
@@ -70,8 +70,10 @@ def restore_discovery(discovery: PlaceDiscovery, arrays: StateArrays, meta: dict
     d = discovery
     d.key_places_ = keyplaces_from_state(arrays, meta["key_places"])
     d.n_windows_ = int(meta["n_windows"])
-    d._selected_members = set(arrays.get("selected_members", np.int64, (None,)).tolist())
     d._selected_label = {a: b for a, b in arrays.get("selected_label", np.int64, (None, 2)).tolist()}
+    # maps from before open key-places: every class counted as closed
+    d._open_key_places = (set(arrays.get("open_key_places", np.int64, (None,)).tolist())
+                          if "open_key_places" in arrays else set())
     d._carried_label = {a: b for a, b in arrays.get("carried_label", np.int64, (None, 2)).tolist()}
     d._seen = arrays.get("seen", np.int64, (None,)).tolist()
     if meta["has_labels"]:
