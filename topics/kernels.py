@@ -65,15 +65,10 @@ def _e_step_with_words(colptr, rows, weights, theta, phi, q_floor, q, ratio, r_p
             e += 2
         if e < end:
             d = rows[e]
-            s = theta[d, 0] * phi[w, 0]
-            for z in range(1, n_topics):
-                s += theta[d, z] * phi[w, z]
-            s = max(s, q_floor)
-            r = weights[e] / s
-            q[e], ratio[e] = s, r
+            q[e], ratio[e] = _q_and_ratio(theta, phi, d, w, weights[e], q_floor)
             for z in range(n_topics):
-                r_phi[d, z] += r * phi[w, z]
-                r_theta[w, z] += r * theta[d, z]
+                r_phi[d, z] += ratio[e] * phi[w, z]
+                r_theta[w, z] += ratio[e] * theta[d, z]
 
 
 @numba.njit(**_COMPILE)
@@ -82,15 +77,19 @@ def _e_step_documents(colptr, rows, weights, theta, phi, q_floor, q, ratio, r_ph
     for w in range(n_words):
         for e in range(colptr[w], colptr[w + 1]):
             d = rows[e]
-            s = theta[d, 0] * phi[w, 0]
-            for z in range(1, n_topics):
-                s += theta[d, z] * phi[w, z]
-            s = max(s, q_floor)
-            r = weights[e] / s
-            q[e] = s
-            ratio[e] = r
+            q[e], ratio[e] = _q_and_ratio(theta, phi, d, w, weights[e], q_floor)
             for z in range(n_topics):
-                r_phi[d, z] += r * phi[w, z]
+                r_phi[d, z] += ratio[e] * phi[w, z]
+
+
+@numba.njit(**_COMPILE)
+def _q_and_ratio(theta, phi, d, w, weight, q_floor):
+    """(q(d,w) floored at q_floor, weight / q(d,w)) of one entry."""
+    s = theta[d, 0] * phi[w, 0]
+    for z in range(1, theta.shape[1]):
+        s += theta[d, z] * phi[w, z]
+    s = max(s, q_floor)
+    return s, weight / s
 
 
 @numba.njit(**_COMPILE)
@@ -300,7 +299,6 @@ def normalised_columns(phi, factor, step, parameter_floor):
     half = step - whole == 0.5
     general = not (half or step == whole) or whole > 8
     out = np.empty((n_words, n_topics))
-    totals = np.zeros(n_topics)
     for w in range(n_words):
         for z in range(n_topics):
             y = np.float64(factor[w, z]) * largest[z]
@@ -310,15 +308,8 @@ def normalised_columns(phi, factor, step, parameter_floor):
                 p = np.sqrt(y) if half else 1.0
                 for _ in range(whole):
                     p *= y
-            v = phi[w, z] * p
-            out[w, z] = v
-            totals[z] += v
-    for z in range(n_topics):
-        totals[z] = 1.0 / totals[z] if totals[z] > 0.0 else 0.0
-    for w in range(n_words):
-        for z in range(n_topics):
-            v = out[w, z] * totals[z]
-            out[w, z] = v if v >= parameter_floor else 0.0
+            out[w, z] = phi[w, z] * p
+    normalise_columns_into(out, parameter_floor, out)
     return out
 
 
