@@ -1,4 +1,5 @@
-"""Compiled loops of the sparse pLSI E-step (numba), for `keyplaces.topics.em`.
+"""Compiled loops of sparse pLSI (numba), for `keyplaces.topics.em`: the E-step, step 2's per-document
+EM, the p(w|z) M-step's normalisation and a sliding window's by-word order.
 
 numpy can only run an E-step as separate passes over all of X's entries (gather the rows of
 p(w|z), the products, the sparse transpose product), each one streaming nnz x K values through
