@@ -29,13 +29,13 @@ itself (nothing came before it), and `finish()` selects the classes of the last 
 after the region (the end of the stream), so every class of the stream gets its turn.
 
 No duplicates: a class whose first or midpoint frame is a member of an already selected key-place
-is that key-place's class seen again and is not selected. Except where the earlier class ran to the
-newest frame of its window ("open": where it ends was not yet seen): a later window may split it,
-and a class carved out of it is a new place unless most of its frames are the open key-place's and
-most of the open key-place's frames in the window are in it. A new place's frames, the earlier
-representative frames excepted, are labelled with it from then on. (With the strict rule alone one
-window's class over three areas of the 5-area world, world seed 1, ran to its window's end and held
-off every key-place for 450 frames; two area visits had none.) If DBSCAN labels
+is not selected again. A class that would be selected but runs to the window's newest frame is
+deferred: where it ends is not yet seen, and selected now its members would hold off every class a
+later window finds inside them. The next window selects, in its place, the class that holds that
+window's first frame (the deferred class as it goes on, seen with 50 more frames), if that class
+is new; only one window's deferral is carried. (Without it, one window's class over three areas of
+the 5-area world, world seed 1, held off every key-place for 450 frames, and two area visits had
+none.) If DBSCAN labels
 everything noise, the window yields no key-place (logged).
 """
 
@@ -166,8 +166,8 @@ class PlaceDiscovery:
         self.mode = mode
         self.key_places_: list[KeyPlace] = []
         self.n_windows_ = 0
-        self._selected_label: dict[int, int] = {}   # frame id -> key-place id of the latest class selected with it
-        self._open_key_places: set[int] = set()     # key-places whose class ran to its window's newest frame
+        self._selected_label: dict[int, int] = {}   # frame id -> key-place id, members at selection
+        self._deferred = False                      # the last window deferred a class (see the module doc)
         self._carried_label: dict[int, int] = {}    # frame id -> key-place id, by class continuation
         self._seen: list[int] = []
         self._last = None
@@ -231,7 +231,7 @@ class PlaceDiscovery:
         p_z_d, doc_ids, window_start, counts, window_index = self._last
         start = 0 if window_start == 0 else self.selection_offset
         selected = self._select(self.classes_, p_z_d, doc_ids, counts, window_index,
-                                lambda first: first >= start)
+                                lambda first: first >= start, final=True)
         self._carry_labels(self.classes_, doc_ids)
         self._last = None
         return selected
@@ -250,8 +250,8 @@ class PlaceDiscovery:
 
     def frame_labels(self, frame_ids=None) -> np.ndarray:
         """(n,) int64 key-place id of each frame (default: every frame seen, in order); -1 for a
-        frame no key-place's class reached (DBSCAN noise). A frame takes the latest key-place whose
-        class held it at selection, else the one whose class it continued in a later window."""
+        frame no key-place's class reached (DBSCAN noise). A frame takes the key-place whose class
+        held it at selection, else the one whose class it continued in a later window."""
         frame_ids = np.asarray(self._seen if frame_ids is None else frame_ids, dtype=np.int64)
         return np.array([self._selected_label.get(int(f), self._carried_label.get(int(f), NOISE))
                          for f in frame_ids], dtype=np.int64)
@@ -307,14 +307,22 @@ class PlaceDiscovery:
             later = np.concatenate([[True], doc_ids[1:] > latest[:-1]])
         self._seen.extend(doc_ids[later].tolist())
 
-    def _select(self, classes, p_z_d, doc_ids, counts, window_index, in_region) -> list[KeyPlace]:
+    def _select(self, classes, p_z_d, doc_ids, counts, window_index, in_region, final: bool = False
+                ) -> list[KeyPlace]:
         chosen = []
-        owners = np.array([self._selected_label.get(f, NOISE) for f in doc_ids.tolist()], dtype=np.int64)
+        deferred, self._deferred = self._deferred and not final, False
         for start, stop in _class_bounds(classes):
-            if in_region(start) and not self._is_selected_class(owners, start, stop):
-                chosen.append((start, stop, int(doc_ids[start + (stop - start) // 2])))
+            continued = deferred and start == 0  # the class a deferred one went on as
+            if not (in_region(start) or continued):
+                continue
+            representative = int(doc_ids[start + (stop - start) // 2])
+            if int(doc_ids[start]) in self._selected_label or representative in self._selected_label:
+                continue
+            if stop == doc_ids.size and not continued and not final:
+                self._deferred = True  # runs to the newest frame: where it ends is not yet seen
+                continue
+            chosen.append((start, stop, representative))
         bags = _summed_rows(counts, [(start, stop) for start, stop, _ in chosen])
-        representatives = {k.representative_id for k in self.key_places_}
         selected = []
         for (start, stop, representative), bag in zip(chosen, bags):
             members = doc_ids[start:stop].copy()
@@ -323,29 +331,10 @@ class PlaceDiscovery:
                 topic_signature=p_z_d[start:stop].mean(axis=0), bag_of_words=bag,
                 window_index=window_index, kind="exemplar" if self.mode == "temporal" else "place")
             self.key_places_.append(key_place)
-            if stop == doc_ids.size:
-                self._open_key_places.add(key_place.id)
             for m in members.tolist():
-                earlier = self._selected_label.get(m)
-                if earlier is None or (earlier in self._open_key_places and m not in representatives):
-                    self._selected_label[m] = key_place.id
+                self._selected_label.setdefault(m, key_place.id)
             selected.append(key_place)
         return selected
-
-    def _is_selected_class(self, owners: np.ndarray, start: int, stop: int) -> bool:
-        """Whether the class at window positions start:stop is the class of an earlier key-place seen
-        again (see the module docstring). owners: (n_window,) the key-place each frame is labelled
-        with at selection (-1: none)."""
-        held = owners[start:stop]
-        for frame_owner in (held[0], held[(stop - start) // 2]):
-            if frame_owner != NOISE and frame_owner not in self._open_key_places:
-                return True
-        is_open = np.isin(held, list(self._open_key_places))
-        if not is_open.any():
-            return False
-        earlier = np.bincount(held[is_open]).argmax()
-        shared = int(np.count_nonzero(held == earlier))
-        return 2 * shared > stop - start and 2 * shared > int(np.count_nonzero(owners == earlier))
 
     def _carry_labels(self, classes: np.ndarray, doc_ids: np.ndarray) -> None:
         """A class that holds frames of a key-place passes that key-place to its unlabelled frames: the

@@ -45,12 +45,11 @@ def discovery_state_arrays(discovery: PlaceDiscovery) -> tuple[dict[str, np.ndar
     arrays, keyplace_meta = keyplaces_state_arrays(d.key_places_)
     arrays.update({
         "selected_label": np.array(list(d._selected_label.items()), np.int64).reshape(-1, 2),
-        "open_key_places": np.array(sorted(d._open_key_places), np.int64),
         "carried_label": np.array(list(d._carried_label.items()), np.int64).reshape(-1, 2),
         "seen": np.array(d._seen, np.int64),
     })
     meta = {"key_places": keyplace_meta, "n_windows": d.n_windows_, "last": None,
-            "has_labels": hasattr(d, "classes_")}
+            "has_labels": hasattr(d, "classes_"), "deferred": d._deferred}
     if hasattr(d, "classes_"):
         # "dbscan_labels": the array's name from before HDBSCAN, so that older maps still load
         arrays.update({"dbscan_labels": np.asarray(d.cluster_labels_, np.int64),
@@ -71,9 +70,7 @@ def restore_discovery(discovery: PlaceDiscovery, arrays: StateArrays, meta: dict
     d.key_places_ = keyplaces_from_state(arrays, meta["key_places"])
     d.n_windows_ = int(meta["n_windows"])
     d._selected_label = {a: b for a, b in arrays.get("selected_label", np.int64, (None, 2)).tolist()}
-    # maps from before open key-places: every class counted as closed
-    d._open_key_places = (set(arrays.get("open_key_places", np.int64, (None,)).tolist())
-                          if "open_key_places" in arrays else set())
+    d._deferred = bool(meta.get("deferred", False))  # maps from before deferral: none
     d._carried_label = {a: b for a, b in arrays.get("carried_label", np.int64, (None, 2)).tolist()}
     d._seen = arrays.get("seen", np.int64, (None,)).tolist()
     if meta["has_labels"]:

@@ -143,23 +143,20 @@ def _mixtures(pattern: str) -> np.ndarray:
     return np.eye(3)[["abc".index(c) for c in pattern]]
 
 
-@pytest.mark.parametrize("first_window, selects", [("a" * 60, True), ("a" * 41 + "c" * 19, False)])
-def test_a_later_window_splits_a_class_only_when_it_ran_to_its_windows_end(first_window, selects):
-    # Window 0 (frames 0-59) holds class a from frame 0: up to its last frame (open), or ended by class
-    # c at frame 41 (closed). Window 1 (frames 10-69) splits frames 15-30 off as class b, which begins
-    # in its selection region (frames 11-20).
+@pytest.mark.parametrize("first_window, deferred", [("a" * 60, True), ("a" * 41 + "c" * 19, False)])
+def test_a_class_running_to_its_windows_end_is_selected_as_the_next_window_sees_it(first_window, deferred):
+    # Window 0 (frames 0-59) holds class a from frame 0: up to its newest frame, or ended by class c at
+    # frame 41. Window 1 (frames 10-69) splits a into frames 10-14 and class b, frames 15-30, which
+    # begins in its selection region (frames 11-20).
     discovery = PlaceDiscovery(eps=0.05, min_pts=3, region_width=10, clustering="dbscan", max_noise_gap=0)
-    discovery.update(_mixtures(first_window), np.arange(60), 0)
-    first = discovery.key_places_[0]
-    assert first.member_ids[0] == 0
-    new = discovery.update(_mixtures("a" * 5 + "b" * 16 + "c" * 39), np.arange(10, 70), 10)
-    assert [k.member_ids[0] for k in new] == ([15] if selects else [])
-    labels = discovery.frame_labels(np.arange(70))
-    if selects:  # b's frames follow the later class, the earlier representative frame excepted
-        assert set(labels[15:30]) == {new[0].id} and first.representative_id == 30 and labels[30] == first.id
-        assert np.all(labels[31:60] == first.id)
-    else:
-        assert np.all(labels[:41] == first.id)
+    first = discovery.update(_mixtures(first_window), np.arange(60), 0)
+    second = discovery.update(_mixtures("a" * 5 + "b" * 16 + "c" * 39), np.arange(10, 70), 10)
+    if deferred:  # a is not selected in window 0; window 1 selects what a went on as (10-14), then b
+        assert first == [] and [k.member_ids.tolist() for k in second] == [list(range(10, 15)), list(range(15, 31))]
+    else:  # a is selected in window 0, and b begins inside it
+        assert [k.member_ids[[0, -1]].tolist() for k in first] == [[0, 40]] and second == []
+    representatives = [k.representative_id for k in discovery.key_places_]
+    assert representatives == sorted(representatives)
 
 
 def test_config_builds_discovery_with_the_fold_in_as_region_width():
