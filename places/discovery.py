@@ -32,11 +32,11 @@ No duplicates: a class whose first or midpoint frame is a member of an already s
 is not selected again. A class that would be selected but runs to the window's newest frame is
 deferred: where it ends is not yet seen, and selected now its members would hold off every class a
 later window finds inside them. The next window selects, in its place, the class that holds that
-window's first frame (the deferred class as it goes on, seen with 50 more frames), if that class
-is new; only one window's deferral is carried. (Without it, one window's class over three areas of
-the 5-area world, world seed 1, held off every key-place for 450 frames, and two area visits had
-none.) If DBSCAN labels
-everything noise, the window yields no key-place (logged).
+window's first frame (the deferred class as it goes on, seen a fold-in later), if that class is
+new; only one window's deferral is carried, and `finish()` defers nothing. (Without it, one window's
+class over three areas of the 5-area world, world seed 1, held off every key-place for 450 frames,
+and two area visits had none.) If DBSCAN labels everything noise, the window yields no key-place
+(logged).
 """
 
 from __future__ import annotations
