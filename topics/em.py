@@ -284,11 +284,11 @@ class EMRun(NamedTuple):
     n_e_steps: int
 
 
-def _raised(values: np.ndarray, factor: np.ndarray, step, axis: int) -> np.ndarray:
-    """values * factor**step in float64 (a new array): EM's multiplicative update raised to `step`,
-    up to a positive scale per slice along `axis` (the normalisation that follows absorbs it). The
-    factor is divided by its largest value per slice first, so no power overflows."""
-    largest = factor.max(axis=axis, keepdims=True)
+def _raised_rows(values: np.ndarray, factor: np.ndarray, step) -> np.ndarray:
+    """values * factor**step in float64 (a new array): EM's multiplicative update of p(z|d) raised
+    to `step`, up to a positive scale per row (the normalisation that follows absorbs it). The
+    factor is divided by its largest value per row first, so no power overflows."""
+    largest = factor.max(axis=1, keepdims=True)
     largest[largest <= 0] = 1
     out = np.divide(factor, largest, dtype=np.float64)
     np.power(out, step, out=out)
@@ -305,7 +305,7 @@ def _m_step(theta: np.ndarray, phi: np.ndarray, expected: ExpectedCounts, steps:
     if steps is None:
         return normalise_rows(expected.n_dz), normalise_columns(with_word_counts(expected).n_wz)
     theta_step, phi_step = steps
-    return (normalise_rows(_raised(theta, expected.doc_factor, theta_step, 1)),
+    return (normalise_rows(_raised_rows(theta, expected.doc_factor, theta_step)),
             normalised_columns(np.ascontiguousarray(phi, dtype=np.float64), expected.word_factor, float(phi_step),
                                _PARAMETER_FLOOR))
 

@@ -283,17 +283,16 @@ def rows_word_factor(colptr, rows, ratio, theta, start, stop):
 
 @numba.njit(**_COMPILE)
 def normalised_columns(phi, factor, step, parameter_floor):
-    """EM's M-step for p(w|z): phi * factor^step per entry (factor divided by its column's largest
-    value first, so no power overflows; step 1 is the plain step), columns scaled to sum to 1 (an
-    all-zero column stays zero), entries below parameter_floor 0. phi (n_words, K) float64,
-    factor (n_words, K) R.T @ theta; returns a new (n_words, K) float64 array. Half-integer steps
-    are formed by products and a square root (no general power)."""
+    """The over-relaxed M-step for p(w|z): phi * factor^step per entry (factor divided by its
+    column's largest value first, so no power overflows), columns scaled to sum to 1 (an all-zero
+    column stays zero), entries below parameter_floor 0. phi (n_words, K) float64, factor
+    (n_words, K) R.T @ theta; returns a new (n_words, K) float64 array. Half-integer steps are
+    formed by products and a square root (no general power)."""
     n_words, n_topics = phi.shape
     largest = np.zeros(n_topics)
-    if step != 1.0:
-        for w in range(n_words):
-            for z in range(n_topics):
-                largest[z] = max(largest[z], np.float64(factor[w, z]))
+    for w in range(n_words):
+        for z in range(n_topics):
+            largest[z] = max(largest[z], np.float64(factor[w, z]))
     for z in range(n_topics):
         largest[z] = 1.0 / largest[z] if largest[z] > 0.0 else 1.0
     whole = int(step)
