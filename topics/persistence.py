@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from keyplaces.state import StateArrays, pack_csr, pack_csr_list
-from keyplaces.topics.em import ExpectedCounts, e_step
+from keyplaces.topics.em import ExpectedCounts, SparseCounts, e_step
 from keyplaces.topics.iplsi import IncrementalPLSI, _KeptEStep
 
 
@@ -89,6 +89,7 @@ def restore_topic_model(model: IncrementalPLSI, arrays: StateArrays, meta: dict)
                  "_last_window_e_step"):
         if hasattr(model, name):
             delattr(model, name)
+    model._window_counts = None
     if meta["fitted"]:
         K = model.n_topics
         model.X_ = arrays.csr("X")
@@ -99,6 +100,7 @@ def restore_topic_model(model: IncrementalPLSI, arrays: StateArrays, meta: dict)
         model.window_start_ = int(meta["window_start"])
         model.log_likelihood_ = [float(v) for v in meta["log_likelihood"]]
         model.updates_ = [dict(u) for u in meta["updates"]]
-        model._last_window_e_step = _restore_kept_e_step(model, arrays, meta)
-    model._window_counts = None
+        kept = model._last_window_e_step = _restore_kept_e_step(model, arrays, meta)
+        if kept.X is model.X_:  # no remap since: the kept E-step's by-word order is the window's
+            model._window_counts = SparseCounts(model.X_, np.dtype(model.precision), kept.expected.ratio_by_word[1])
     return model
