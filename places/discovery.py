@@ -206,6 +206,7 @@ class PlaceDiscovery:
         if classes.max(initial=NOISE) == NOISE:
             logger.info("window %d: %s left all %d documents as noise; no key-place",
                         window_index, self.clustering.upper(), doc_ids.size)
+            self._deferred = False  # no class went on from a deferred one
             return []
         region_start = 0 if window_start == 0 else self.selection_offset
         selected = self._select(classes, p_z_d, doc_ids, counts, window_index,

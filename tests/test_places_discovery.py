@@ -159,6 +159,16 @@ def test_a_class_running_to_its_windows_end_is_selected_as_the_next_window_sees_
     assert representatives == sorted(representatives)
 
 
+def test_a_deferral_does_not_outlive_an_all_noise_window():
+    discovery = PlaceDiscovery(eps=0.05, min_pts=3, region_width=10, clustering="dbscan", max_noise_gap=0)
+    assert discovery.update(_mixtures("a" * 60), np.arange(60), 0) == []  # deferred
+    scattered = np.random.default_rng(0).dirichlet(np.ones(3), 60)  # no two mixtures within Eps: all noise
+    assert discovery.update(scattered, np.arange(10, 70), 10) == [] and discovery.classes_.max() == -1
+    # the class holding window 2's first frame is no deferred class's continuation: only b is new
+    new = discovery.update(_mixtures("a" * 5 + "b" * 16 + "c" * 39), np.arange(20, 80), 20)
+    assert [k.member_ids[0] for k in new] == [25]
+
+
 def test_config_builds_discovery_with_the_fold_in_as_region_width():
     discovery = make_place_discovery(PlacesConfig(eps=0.3, min_pts=4), fold_in=40)
     assert (discovery.eps, discovery.min_pts, discovery.region_width, discovery.selection_offset) == (0.3, 4, 40, 1)
