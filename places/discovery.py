@@ -197,7 +197,7 @@ class PlaceDiscovery:
         self.n_windows_ += 1
         self._remember(doc_ids)
         if doc_ids.size == 0:
-            self._last = None
+            self._last, self._deferred = None, False
             return []
         clusters = self._cluster(p_z_d)
         classes = contiguous_classes(clusters, self.max_noise_gap, self.min_class_frames)
