@@ -53,7 +53,7 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 
 # Columns in table order; the timing ones differ between runs of the same job.
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
-           "places_covered", "places", "visits_covered", "visits", "ari", "nmi", "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision",
+           "places_covered", "places", "visits_covered", "visits", "ari", "nmi", "homogeneity", "completeness", "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision",
            "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m",
            "ate_optimised_m", "kitti_t_err_percent", "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
@@ -228,10 +228,7 @@ def run_figures(report: dict | None, summary: dict) -> dict:
            "vocabulary_words": (summary.get("vocabulary") or {}).get("words"),
            "ms_per_frame": (1e3 * sum(s["total_s"] for s in stages.values()) / frames) if frames else None,
            "wall_time_s": summary.get("wall_time_s")}
-    if truth.get("segmentation"):
-        out["ari"], out["nmi"] = truth["segmentation"]["ari"], truth["segmentation"]["nmi"]
-    if truth.get("segmentation_in_view"):
-        out["ari_in_view"] = truth["segmentation_in_view"]["ari"]
+    out.update(segmentation_columns(truth.get("segmentation"), truth.get("segmentation_in_view")))
     if report is not None:
         trajectory = report.get("trajectories", {}).get("trajectory", {})
         out["ate_optimised_m"] = trajectory.get("ate_m", {}).get("rmse", out["ate_optimised_m"])
@@ -243,6 +240,13 @@ def run_figures(report: dict | None, summary: dict) -> dict:
         out["revisit_recall"] = pr.get("accepted_recall")
         out["pr_average_precision"] = (pr.get("curve") or {}).get("average_precision")
     return out
+
+
+def segmentation_columns(scores: dict | None, in_view: dict | None) -> dict:
+    """The bench's segmentation columns from segmentation_scores' dicts (None: not measured)."""
+    scores = scores or {}
+    return {"ari": scores.get("ari"), "nmi": scores.get("nmi"), "homogeneity": scores.get("homogeneity"),
+            "completeness": scores.get("completeness"), "ari_in_view": (in_view or {}).get("ari")}
 
 
 def run_job(job: dict) -> list[dict]:
@@ -304,15 +308,14 @@ def _run_job(job: dict) -> list[dict]:
                         "revisit_recall", "pr_average_precision", "ate_optimised_m"):
                 row[key] = None  # the baseline only selects frames; no loop closure runs over them
             row["note"] = (note + "; " if note else "") + "selection metrics only, from the frames of ours"
-            row["ari"] = row["nmi"] = row["ari_in_view"] = None
+            row.update(segmentation_columns(None, None))
             if seq.gt_place_labels is not None:
                 from keyplaces.evaluation import segmentation_scores
 
                 labels = nearest_selected_labels(n, selected)
-                scores = segmentation_scores(labels, seq.gt_place_labels)
-                row["ari"], row["nmi"] = scores["ari"], scores["nmi"]
-                if seq.gt_view_labels is not None:
-                    row["ari_in_view"] = segmentation_scores(labels, seq.gt_view_labels)["ari"]
+                row.update(segmentation_columns(
+                    segmentation_scores(labels, seq.gt_place_labels),
+                    None if seq.gt_view_labels is None else segmentation_scores(labels, seq.gt_view_labels)))
         else:
             selected = ours
         row.update(selection_figures(selected, n, seq.gt_poses, seq.gt_place_labels,
@@ -400,7 +403,7 @@ def run_bench(sequences: list[str], configuration_names: list[str], out_dir: str
     return rows
 
 
-SPREAD_COLUMNS = ("kept_percent", "visits_covered", "ari", "nmi", "ari_in_view", "loop_precision", "loop_recall",
+SPREAD_COLUMNS = ("kept_percent", "visits_covered", "ari", "nmi", "homogeneity", "completeness", "ari_in_view", "loop_precision", "loop_recall",
                   "ate_optimised_m")
 
 
@@ -464,7 +467,8 @@ def bench_table(rows: list[dict]):
     headers = [("sequence", "sequence"), ("configuration", "configuration"), ("key_places", "key-places"),
                ("kept_percent", "kept %"), ("coverage_percent", "coverage %"), ("places_covered", "places"),
                ("visits_covered", "visits"),
-               ("ari", "ARI"), ("nmi", "NMI"), ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
+               ("ari", "ARI"), ("nmi", "NMI"), ("homogeneity", "homog"), ("completeness", "compl"),
+               ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
                ("loop_recall", "loop rec"),
                ("pr_average_precision", "PR AP"), ("ate_optimised_m", "ATE opt m"),
                ("ate_odometry_m", "ATE odo m"), ("map_memory_bytes", "map MB"), ("ms_per_frame", "ms/frame")]

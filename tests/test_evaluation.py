@@ -276,6 +276,15 @@ def test_segmentation_scores_and_sparsity():
     assert scores["ari"] == pytest.approx(1.0) and scores["nmi"] == pytest.approx(1.0) and scores["frames"] == 8
     merged = segmentation_scores(np.array([0, 0, 0, 0, 0, 0, 1, 1, 1]), truth)
     assert merged["ari"] < 1.0
+    # places 0 and 1 in one class: completeness stays 1, homogeneity falls
+    assert merged["completeness"] == pytest.approx(1.0) and merged["homogeneity"] < 0.7
+    # each place split in two, plus a noise frame: homogeneity stays 1, completeness falls
+    split = segmentation_scores(np.array([0, 0, 1, 2, 2, 3, 4, -1, 9]), truth)
+    assert split["homogeneity"] == pytest.approx(1.0) and split["completeness"] < 0.7
+    assert (split["classes"], split["true_classes"], split["noise_fraction"]) == (5, 3, pytest.approx(1 / 8))
+    for scores in (scores, merged, split):
+        h, c = scores["homogeneity"], scores["completeness"]
+        assert scores["nmi"] == pytest.approx(2 * h * c / (h + c))
     assert kept_percent(9, 1250) == pytest.approx(0.72)
     with pytest.raises(EvaluationError):
         kept_percent(3, 2)

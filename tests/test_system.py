@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from sklearn.metrics import adjusted_rand_score
+from sklearn.metrics import adjusted_rand_score, homogeneity_completeness_v_measure
 
 from keyplaces.config import load_config
 from keyplaces.datasets.synthetic.config import SyntheticConfig
@@ -83,7 +83,11 @@ def test_frame_places_csv_holds_the_labels_the_segmentation_was_scored_on(small_
     for r in rows:  # a key-place's representative frame is one of its class's frames
         assert key_place[r["representative_frame"]] == r["id"]
     labels = SyntheticSequence(SyntheticConfig(**SMALL_WORLD["synthetic"])).gt_place_labels
-    assert summary["ground_truth"]["segmentation"]["ari"] == pytest.approx(adjusted_rand_score(labels, group))
+    scored = summary["ground_truth"]["segmentation"]
+    assert scored["ari"] == pytest.approx(adjusted_rand_score(labels, group))
+    homogeneity, completeness, _ = homogeneity_completeness_v_measure(labels, group)
+    assert (scored["homogeneity"], scored["completeness"]) == (pytest.approx(homogeneity), pytest.approx(completeness))
+    assert scored["classes"] == len(set(group_of.values())) and scored["true_classes"] == len(set(labels.tolist()))
 
 
 def test_results_folder_has_every_file(small_run):

@@ -1,18 +1,25 @@
-"""Place segmentation against ground-truth labels (ARI, NMI) and map sparsity."""
+"""Place segmentation against ground-truth labels (ARI, NMI, homogeneity, completeness) and map sparsity."""
 
 from __future__ import annotations
 
 import numpy as np
-from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+from sklearn.metrics import adjusted_rand_score, homogeneity_completeness_v_measure
 
 from keyplaces.evaluation.errors import EvaluationError
 
 
 def segmentation_scores(predicted: np.ndarray, truth: np.ndarray, ignore_truth_label: int | None = -1) -> dict:
-    """ARI and NMI (arithmetic normalisation, scikit-learn's default) of per-frame place labels.
+    """ARI, NMI and NMI's two halves of per-frame place labels.
 
     predicted, truth: (N,) int labels; frames whose truth is `ignore_truth_label` (unlabelled)
     are left out. A predicted noise label (-1) counts as one more cluster.
+
+    NMI (arithmetic normalisation, scikit-learn's default) is the harmonic mean of homogeneity
+    (each predicted class lies within one true place: 1 when no class mixes places) and
+    completeness (each true place lies within one predicted class: 1 when no place is split), so
+    the two say whether a low score comes from mixing places or from splitting them. `classes` and
+    `true_classes` count the labels of each side (noise not counted), `noise_fraction` is the share
+    of frames labelled -1.
     """
     predicted = np.asarray(predicted).reshape(-1)
     truth = np.asarray(truth).reshape(-1)
@@ -21,9 +28,12 @@ def segmentation_scores(predicted: np.ndarray, truth: np.ndarray, ignore_truth_l
     keep = np.ones(len(truth), dtype=bool) if ignore_truth_label is None else truth != ignore_truth_label
     if not np.any(keep):
         raise EvaluationError("no frame has a ground-truth place label")
-    return {"ari": float(adjusted_rand_score(truth[keep], predicted[keep])),
-            "nmi": float(normalized_mutual_info_score(truth[keep], predicted[keep])),
-            "frames": int(keep.sum())}
+    predicted, truth = predicted[keep], truth[keep]
+    homogeneity, completeness, nmi = homogeneity_completeness_v_measure(truth, predicted)
+    return {"ari": float(adjusted_rand_score(truth, predicted)), "nmi": float(nmi),
+            "homogeneity": float(homogeneity), "completeness": float(completeness),
+            "classes": int(np.unique(predicted[predicted != -1]).size), "true_classes": int(np.unique(truth).size),
+            "noise_fraction": float(np.mean(predicted == -1)), "frames": int(keep.sum())}
 
 
 def visits_with_selection(truth: np.ndarray, selected: np.ndarray, ignore_truth_label: int | None = -1) -> dict:
