@@ -100,13 +100,16 @@ class BundleAdjustmentConfig(StrictModel):
 
 
 class MonoConfig(StrictModel):
-    """Monocular initialisation from an essential matrix."""
+    """Monocular initialisation from an essential matrix, and the triangulation of new landmarks."""
 
     init_min_parallax_px: float = Field(20.0, gt=0.0)
     init_min_inliers: int = Field(80, ge=8)
     max_init_frames: int = Field(30, ge=1, description="frames to wait for parallax before restarting the reference")
     init_baseline_sigma: float = Field(0.01, gt=0.0, description="sigma of the two-view start's baseline length "
                                        "(the scale gauge), as a fraction of it")
+    triangulation_keyframes: int = Field(
+        3, ge=1, description="earlier keyframes of the adjustment window a new keyframe's unmatched keypoints are "
+                             "triangulated against (mono): the previous one and the widest baselines")
 
 
 class LossConfig(StrictModel):

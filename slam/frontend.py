@@ -749,7 +749,21 @@ class FrontEnd:
         return X, ok
 
     def _triangulate_new(self, prev: KeyframeRecord, cur: KeyframeRecord) -> None:
-        """Mono: new landmarks from the unmatched keypoints of the previous and the new keyframe."""
+        """Mono: new landmarks from the new keyframe's unmatched keypoints, matched to those of
+        earlier keyframes of the adjustment window (this segment's): the widest baselines first,
+        then the previous keyframe, which shares the most keypoints. Where keyframes come close
+        together (a turn, or slow forward motion, makes one every frame) the previous keyframe alone
+        gives most points too small a triangulation angle: on KITTI 00 the map thinned out after
+        the first turn until tracking was lost."""
+        centre = cur.T_w_c[:3, 3]
+        wider = [self.keyframes[k] for k in self._window
+                 if k not in (cur.id, prev.id) and self.keyframes[k].segment == cur.segment]
+        wider.sort(key=lambda kf: -float(np.linalg.norm(kf.T_w_c[:3, 3] - centre)))
+        for kf in wider[:self.config.mono.triangulation_keyframes - 1] + [prev]:
+            self._triangulate_pair(kf, cur)
+
+    def _triangulate_pair(self, prev: KeyframeRecord, cur: KeyframeRecord) -> None:
+        """Mono: new landmarks from the keypoints unmatched in both an earlier keyframe and the new one."""
         fa = np.flatnonzero(prev.landmark_ids < 0)
         fb = np.flatnonzero(cur.landmark_ids < 0)
         if len(fa) < 8 or len(fb) < 8:

@@ -192,7 +192,10 @@ def test_same_seed_same_trajectory(kitti06):
 def test_kitti00_mono_starts_early_with_a_covariance_and_tracks_up_to_scale():
     from keyplaces.datasets import open_sequence
 
-    seq = open_sequence(shared_path("kitti", "sequences", "00"), limit=60)
+    # the whole clip: after its first turn (frames ~95-125) keyframes come every frame, and before new
+    # landmarks were triangulated against wider baselines than the previous keyframe's the map thinned
+    # out until tracking was lost at frame 137
+    seq = open_sequence(shared_path("kitti", "sequences", "00"))
     assert seq.calibration.sensor.value == "mono"
     front_end = build_front_end(FrontEndConfig(), seq.calibration, seed=0)
     outputs = [front_end.process(seq[i]) for i in range(len(seq))]
