@@ -133,3 +133,20 @@ def test_empty_folder_named_as_images(tmp_path):
     (tmp_path / "calibration.yaml").write_text(CALIB)
     with pytest.raises(DatasetError, match="no images .* the sequence has no frames"):
         open_sequence(tmp_path, format="images")
+
+
+def test_a_still_mono_camera_runs_to_the_end_and_says_why_nothing_was_mapped(tmp_path, caplog):
+    from keyplaces.config import load_config
+    from keyplaces.pipeline import Pipeline
+
+    root = tmp_path / "still"
+    root.mkdir()
+    texture = cv2.resize(np.random.default_rng(0).integers(0, 255, (60, 80), dtype=np.uint8), (320, 240),
+                         interpolation=cv2.INTER_NEAREST)
+    for i in range(15):  # one textured view, never moving: no parallax for a two-view start
+        cv2.imwrite(str(root / f"{i:03d}.png"), texture)
+    (root / "calibration.yaml").write_text("fx: 300\nfy: 300\ncx: 160\ncy: 120\nrate_hz: 10\n")
+    with caplog.at_level("WARNING"):
+        summary = Pipeline(str(root), tmp_path / "out", load_config(None), progress=False).run().summary
+    assert summary["keyframes"] == 0 and summary["status_counts"]["initializing"] == 15
+    assert "no keyframe in 15 frames: monocular initialisation never found 20 px of parallax" in caplog.text
