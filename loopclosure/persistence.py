@@ -229,8 +229,11 @@ def loop_closer_state_arrays(closer: LoopCloser) -> tuple[dict[str, np.ndarray],
 
 
 def _candidate_fields(row: dict) -> dict:
-    """A loops.json row back to LoopCandidate's fields (poses as (4, 4) float64 arrays)."""
-    return {k: np.asarray(v, np.float64) if k.startswith("T_") and v is not None else v for k, v in row.items()}
+    """A loops.json row back to LoopCandidate's fields (poses as (4, 4) float64 arrays). Rows saved
+    before `same_place` existed link the ends of accepted loops only."""
+    fields = {k: np.asarray(v, np.float64) if k.startswith("T_") and v is not None else v for k, v in row.items()}
+    fields.setdefault("same_place", bool(fields.get("accepted", False)))
+    return fields
 
 
 def restore_loop_closer(closer: LoopCloser, arrays: StateArrays, meta: dict,

@@ -77,10 +77,12 @@ class Verification:
     """The outcome of one geometric check.
 
     T_candidate_query: (4, 4) float64 pose of the query camera in the candidate camera's frame
-    (None when no pose was found). covariance: (6, 6) float64 of T_candidate_query in GTSAM's
-    convention (right perturbation, rotation first), ready for `PoseGraph.add_loop(candidate,
-    query, ...)`. reprojection_rms_px: over the inliers. query_inliers, candidate_inliers: (M,)
-    int64 indices of the inlier matches into the two keyframes' arrays.
+    (None when no pose was found; given with WEAK_GEOMETRY too, with its covariance: a pose found
+    whose translation its inliers fix too loosely for a loop factor). covariance: (6, 6) float64
+    of T_candidate_query in GTSAM's convention (right perturbation, rotation first), ready for
+    `PoseGraph.add_loop(candidate, query, ...)`. reprojection_rms_px: over the inliers.
+    query_inliers, candidate_inliers: (M,) int64 indices of the inlier matches into the two
+    keyframes' arrays.
     """
 
     accepted: bool
@@ -322,7 +324,8 @@ class LoopVerifier:
         if self.max_translation_sigma_m is not None and not sigma_m <= self.max_translation_sigma_m:
             logger.debug("weak geometry: translation sigma %.3f m with one of %d inliers left out", sigma_m,
                          len(inliers))
-            return Verification(False, WEAK_GEOMETRY, n_matches, len(inliers), reprojection_rms_px=rms,
+            return Verification(False, WEAK_GEOMETRY, n_matches, len(inliers), T_candidate_query=np.linalg.inv(T_q_c),
+                                covariance=0.5 * (covariance + covariance.T), reprojection_rms_px=rms,
                                 translation_sigma_m=sigma_m)
 
         return Verification(

@@ -1,13 +1,15 @@
 """LoopCloser on a planted world: a true revisit closes the loop, a look-alike place does not."""
 
 import numpy as np
+import pytest
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from keyplaces.loopclosure.closer import KeyPlaceEntry, get_loop_closer
 from keyplaces.loopclosure.config import LoopClosureConfig
 from keyplaces.loopclosure.posegraph import PoseGraph
-from keyplaces.loopclosure.verification import KeyframeData
+from keyplaces.loopclosure.persistence import _candidate_fields
+from keyplaces.loopclosure.verification import WEAK_GEOMETRY, KeyframeData
 from keyplaces.types import Calibration
 
 CAL = Calibration(fx=400.0, fy=400.0, cx=320.0, cy=240.0, width=640, height=480, baseline_m=0.12)
@@ -83,8 +85,8 @@ def drifting_graph(gt):
     return graph
 
 
-def closer():
-    config = LoopClosureConfig(similarity_threshold=0.2, excluded_recent_keyplaces=2)
+def closer(**options):
+    config = LoopClosureConfig(similarity_threshold=0.2, excluded_recent_keyplaces=2, **options)
     return get_loop_closer(config, CAL)
 
 
@@ -110,17 +112,46 @@ def test_true_revisit_closes_the_loop_and_reduces_drift():
     assert accepted[0].n_inliers >= 30
     assert 0 < accepted[0].translation_sigma_m <= lc.verifier.max_translation_sigma_m
     assert accepted[0].to_json()["translation_sigma_m"] == accepted[0].translation_sigma_m
+    assert accepted[0].same_place and accepted[0].to_json()["same_place"]
     after = position_error(graph, gt)
     assert after[last] < 0.1 * before[last]
     assert after.mean() < 0.5 * before.mean()
 
 
-def test_a_look_alike_place_is_rejected_by_the_graph():
-    """The same landmarks 25 m away verify geometrically, but contradict the odometry: rejected."""
+def test_a_revisit_too_loose_for_a_factor_still_makes_one_place():
+    """The same revisit under a translation bound it cannot meet: no factor, the graph untouched,
+    but the two key-places are linked as one place (their pose agrees with the graph)."""
     gt = square_route()
     world = PlantedWorld()
     graph = drifting_graph(gt)
-    lc = closer()
+    lc = closer(max_translation_sigma_m=0.001)
+    for keyplace_id, node in enumerate((0, 20, 40, 60)):
+        data, bag = world.view(gt[node], node)
+        lc.close(KeyPlaceEntry(keyplace_id, node, node, data, bag), graph)
+    before = graph.poses()
+    last = len(gt) - 1
+    data, bag = world.view(gt[last], last)
+    results = lc.close(KeyPlaceEntry(4, last, last, data, bag), graph)
+    assert not any(c.accepted for c in results)
+    (weak,) = [c for c in results if c.same_place]
+    assert (weak.candidate_keyplace, weak.reason) == (0, WEAK_GEOMETRY) and weak.n_inliers >= 30
+    assert weak.T_candidate_query is not None and weak.chi2 <= lc.innovation_chi2
+    after = graph.poses()
+    assert max(np.linalg.norm(after[k][:3, 3] - before[k][:3, 3]) for k in before) < 1e-6
+    # a map saved before same_place existed: its accepted loops are its same-place links
+    row = {k: v for k, v in weak.to_json().items() if k != "same_place"}
+    assert not _candidate_fields(row)["same_place"]
+    assert _candidate_fields({**row, "accepted": True})["same_place"]
+
+
+@pytest.mark.parametrize("max_translation_sigma_m", [0.1, 0.001])
+def test_a_look_alike_place_is_rejected_by_the_graph(max_translation_sigma_m):
+    """The same landmarks 25 m away verify geometrically, but contradict the odometry: rejected,
+    as a loop factor and, when too loose for one, as a same-place link."""
+    gt = square_route()
+    world = PlantedWorld()
+    graph = drifting_graph(gt)
+    lc = closer(max_translation_sigma_m=max_translation_sigma_m)
     data, bag = world.view(gt[0], 0)
     lc.close(KeyPlaceEntry(0, 0, 0, data, bag), graph)
     for keyplace_id, node in enumerate((15, 25), start=1):
@@ -135,8 +166,8 @@ def test_a_look_alike_place_is_rejected_by_the_graph():
     results = lc.close(KeyPlaceEntry(3, 40, 40, look_alike, bag), graph)
     verified = [c for c in results if c.n_inliers >= 30]
     assert verified, "the look-alike must pass the geometric check, or this test checks nothing"
-    assert not any(c.accepted for c in results)
-    assert any("inconsistent" in c.reason for c in verified)
+    assert not any(c.accepted or c.same_place for c in results)
+    assert all(c.chi2 > lc.innovation_chi2 for c in verified)
     after = graph.poses()
     assert max(np.linalg.norm(after[k][:3, 3] - before[k][:3, 3]) for k in before) < 1e-6
     assert np.linalg.norm(offset) > 20

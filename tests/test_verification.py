@@ -263,7 +263,10 @@ def test_a_far_narrow_patch_is_weak_geometry():
     assert unbounded.accepted and unbounded.n_inliers == 45
     assert unbounded.translation_sigma_m > 0.4
     result = LoopVerifier().verify(query, candidate, STEREO)
-    assert not result.accepted and result.reason == WEAK_GEOMETRY and result.T_candidate_query is None
+    assert not result.accepted and result.reason == WEAK_GEOMETRY
+    # the loose pose is still given (a same-place link for the place groups, not a loop factor)
+    np.testing.assert_allclose(result.T_candidate_query, unbounded.T_candidate_query)
+    np.testing.assert_allclose(result.covariance, unbounded.covariance)
     assert result.translation_sigma_m == pytest.approx(unbounded.translation_sigma_m)
     assert LoopVerifier(max_translation_sigma_m=0.6).verify(query, candidate, STEREO).accepted
 
