@@ -53,9 +53,10 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 
 # Columns in table order; the timing ones differ between runs of the same job.
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
-           "places_covered", "places", "visits_covered", "visits", "ari", "nmi", "homogeneity", "completeness", "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision",
-           "loop_recall", "revisit_precision", "revisit_recall", "pr_average_precision", "ate_odometry_m",
-           "ate_optimised_m", "kitti_t_err_percent", "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
+           "places_covered", "places", "visits_covered", "visits", "ari", "nmi", "homogeneity", "completeness",
+           "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision", "loop_recall", "revisit_precision",
+           "revisit_recall", "pr_average_precision", "ate_odometry_m", "ate_optimised_m", "kitti_t_err_percent",
+           "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
 
 
@@ -403,8 +404,8 @@ def run_bench(sequences: list[str], configuration_names: list[str], out_dir: str
     return rows
 
 
-SPREAD_COLUMNS = ("kept_percent", "visits_covered", "ari", "nmi", "homogeneity", "completeness", "ari_in_view", "loop_precision", "loop_recall",
-                  "ate_optimised_m")
+SPREAD_COLUMNS = ("kept_percent", "visits_covered", "ari", "nmi", "homogeneity", "completeness", "ari_in_view",
+                  "loop_precision", "loop_recall", "ate_optimised_m")
 
 
 def over_world_seeds(rows: list[dict]) -> list[dict]:

@@ -182,9 +182,11 @@ class Pipeline:
         })
         if not self.summary["keyframes"]:
             # Nothing downstream ran; say why here rather than leave a folder of empty results to decode.
-            why = (f"monocular initialisation never found {system.front_end.config.mono.init_min_parallax_px:g} px "
-                   "of parallax (a camera that barely moves, or too few keypoints followed)"
-                   if seq.calibration.sensor.value == "mono" else "every frame had too few keypoints, or too few with depth, to start a map")
+            if seq.calibration.sensor.value == "mono":
+                why = (f"monocular initialisation never found {system.front_end.config.mono.init_min_parallax_px:g} "
+                       "px of parallax (a camera that barely moves, or too few keypoints followed)")
+            else:
+                why = "every frame had too few keypoints, or too few with depth, to start a map"
             log.warning("%s: no keyframe in %d frames: %s", seq.name, n, why)
         if seq.gt_poses is not None or seq.gt_place_labels is not None:
             self.summary["ground_truth"] = evaluate_against_ground_truth(seq, system, odometry, optimised)

@@ -336,12 +336,13 @@ class MappingSystem:
     def place_groups(self) -> np.ndarray:
         """(n_key_places,) place group of each key-place: the two ends of every verified same-place
         check (`LoopCandidate.same_place`: accepted loops, and checks whose pose was too loose for a
-        loop factor but agreed with the graph) are the same place seen again. Along a route (spatial mode) only the loops join key-places: topic
-        signatures from windows far apart are not comparable, as the topics drift (on the 5-area
-        world, chaining them within Eps merged three areas' key-places into one group). A static
-        camera's exemplars (temporal mode) also join by chained signatures: the same appearance on
-        another day."""
-        return self.discovery.place_groups(same_place=self._same_place_pairs(), chain_signatures=self._chain_signatures)
+        loop factor but agreed with the graph) are the same place seen again. Along a route
+        (spatial mode) only these checks join key-places: topic signatures from windows far apart
+        are not comparable, as the topics drift (on the 5-area world, chaining them within Eps
+        merged three areas' key-places into one group). A static camera's exemplars (temporal mode)
+        also join by chained signatures: the same appearance on another day."""
+        return self.discovery.place_groups(same_place=self._same_place_pairs(),
+                                           chain_signatures=self._chain_signatures)
 
     def frame_place_labels(self, frame_ids: np.ndarray) -> np.ndarray:
         """(n,) place label of each frame: its key-place's place group (-1: noise)."""

@@ -324,9 +324,9 @@ class LoopVerifier:
         if self.max_translation_sigma_m is not None and not sigma_m <= self.max_translation_sigma_m:
             logger.debug("weak geometry: translation sigma %.3f m with one of %d inliers left out", sigma_m,
                          len(inliers))
-            return Verification(False, WEAK_GEOMETRY, n_matches, len(inliers), T_candidate_query=np.linalg.inv(T_q_c),
-                                covariance=0.5 * (covariance + covariance.T), reprojection_rms_px=rms,
-                                translation_sigma_m=sigma_m)
+            return Verification(False, WEAK_GEOMETRY, n_matches, len(inliers),
+                                T_candidate_query=np.linalg.inv(T_q_c), covariance=0.5 * (covariance + covariance.T),
+                                reprojection_rms_px=rms, translation_sigma_m=sigma_m)
 
         return Verification(
             accepted=True, reason=ACCEPTED, n_matches=n_matches, n_inliers=len(inliers),

@@ -762,26 +762,26 @@ class FrontEnd:
         for kf in wider[:self.config.mono.triangulation_keyframes - 1] + [prev]:
             self._triangulate_pair(kf, cur)
 
-    def _triangulate_pair(self, prev: KeyframeRecord, cur: KeyframeRecord) -> None:
+    def _triangulate_pair(self, earlier: KeyframeRecord, cur: KeyframeRecord) -> None:
         """Mono: new landmarks from the keypoints unmatched in both an earlier keyframe and the new one."""
-        fa = np.flatnonzero(prev.landmark_ids < 0)
+        fa = np.flatnonzero(earlier.landmark_ids < 0)
         fb = np.flatnonzero(cur.landmark_ids < 0)
         if len(fa) < 8 or len(fb) < 8:
             return
-        a = Features(prev.keypoints[fa], np.zeros(len(fa), np.int16), prev.scales[fa], np.zeros(len(fa), np.float32),
-                     prev.descriptors[fa])
+        a = Features(earlier.keypoints[fa], np.zeros(len(fa), np.int16), earlier.scales[fa],
+                     np.zeros(len(fa), np.float32), earlier.descriptors[fa])
         b = Features(cur.keypoints[fb], np.zeros(len(fb), np.int16), cur.scales[fb], np.zeros(len(fb), np.float32),
                      cur.descriptors[fb])
         ia, ib = self._match_descriptors(a, b)
         if len(ia) == 0:
             return
-        T_a_w, T_b_w = invert(prev.T_w_c), invert(cur.T_w_c)
-        T_b_a = T_b_w @ prev.T_w_c
+        T_a_w, T_b_w = invert(earlier.T_w_c), invert(cur.T_w_c)
+        T_b_a = T_b_w @ earlier.T_w_c
         t = T_b_a[:3, 3]
         t_hat = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
         Kinv = np.linalg.inv(self.K)
         F = Kinv.T @ t_hat @ T_b_a[:3, :3] @ Kinv
-        pa = prev.keypoints[fa[ia]].astype(np.float64)
+        pa = earlier.keypoints[fa[ia]].astype(np.float64)
         pb = cur.keypoints[fb[ib]].astype(np.float64)
         lines = np.hstack([pa, np.ones((len(pa), 1))]) @ F.T
         dist = np.abs((lines[:, :2] * pb).sum(1) + lines[:, 2]) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)
@@ -789,16 +789,16 @@ class FrontEnd:
         X, ok = self._triangulate(pa, pb, T_a_w, T_b_w)
         ok &= epi
         for k in np.flatnonzero(ok):
-            f_prev, f_cur = int(fa[ia[k]]), int(fb[ib[k]])
+            f_earlier, f_cur = int(fa[ia[k]]), int(fb[ib[k]])
             lm = self.store.create(X[k], cur.descriptors[f_cur])
-            lm.observe(prev.frame_index, prev.keypoints[f_prev], prev.descriptors[f_prev])
+            lm.observe(earlier.frame_index, earlier.keypoints[f_earlier], earlier.descriptors[f_earlier])
             lm.observe(cur.frame_index, cur.keypoints[f_cur], cur.descriptors[f_cur])
-            prev.landmark_ids[f_prev], cur.landmark_ids[f_cur] = lm.id, lm.id
-            prev.points_c[f_prev] = transform(T_a_w, X[k:k + 1])[0]
+            earlier.landmark_ids[f_earlier], cur.landmark_ids[f_cur] = lm.id, lm.id
+            earlier.points_c[f_earlier] = transform(T_a_w, X[k:k + 1])[0]
             cur.points_c[f_cur] = transform(T_b_w, X[k:k + 1])[0]
-            lm.keyframe_features[prev.id] = f_prev
+            lm.keyframe_features[earlier.id] = f_earlier
             lm.keyframe_features[cur.id] = f_cur
-            self.covisibility.add_observation(prev.id, lm.id)
+            self.covisibility.add_observation(earlier.id, lm.id)
             self.covisibility.add_observation(cur.id, lm.id)
 
 
