@@ -468,8 +468,7 @@ def bench_table(rows: list[dict]):
     headers = [("sequence", "sequence"), ("configuration", "configuration"), ("key_places", "key-places"),
                ("kept_percent", "kept %"), ("coverage_percent", "coverage %"), ("places_covered", "places"),
                ("visits_covered", "visits"),
-               ("ari", "ARI"), ("nmi", "NMI"), ("homogeneity", "homog"), ("completeness", "compl"),
-               ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
+               ("ari", "ARI"), ("nmi", "NMI"), ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
                ("loop_recall", "loop rec"),
                ("pr_average_precision", "PR AP"), ("ate_optimised_m", "ATE opt m"),
                ("ate_odometry_m", "ATE odo m"), ("map_memory_bytes", "map MB"), ("ms_per_frame", "ms/frame")]
