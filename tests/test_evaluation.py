@@ -282,9 +282,9 @@ def test_segmentation_scores_and_sparsity():
     split = segmentation_scores(np.array([0, 0, 1, 2, 2, 3, 4, -1, 9]), truth)
     assert split["homogeneity"] == pytest.approx(1.0) and split["completeness"] < 0.7
     assert (split["classes"], split["true_classes"], split["noise_fraction"]) == (5, 3, pytest.approx(1 / 8))
-    for scores in (scores, merged, split):
-        h, c = scores["homogeneity"], scores["completeness"]
-        assert scores["nmi"] == pytest.approx(2 * h * c / (h + c))
+    for result in (scores, merged, split):
+        h, c = result["homogeneity"], result["completeness"]
+        assert result["nmi"] == pytest.approx(2 * h * c / (h + c))
     assert kept_percent(9, 1250) == pytest.approx(0.72)
     with pytest.raises(EvaluationError):
         kept_percent(3, 2)
