@@ -78,7 +78,8 @@ def run_figures_table(report: dict) -> Table:
     if segmentation:
         table.add_row("segmentation ARI / NMI", f"{segmentation['ari']:.3f} / {segmentation['nmi']:.3f}")
         if segmentation.get("homogeneity") is not None:
-            table.add_row("  homogeneity / completeness", homogeneity_text(segmentation))
+            for row in homogeneity_rows(segmentation):
+                table.add_row(*row)
     memory = report.get("memory") or {}
     table.add_row("map memory", _megabytes(memory.get("map_bytes")))
     table.add_row("vocabulary memory (words)", f"{_megabytes(memory.get('vocabulary_bytes'))} "
@@ -128,10 +129,11 @@ def run_summary_table(summary: dict) -> Table:
     return table
 
 
-def homogeneity_text(scores: dict) -> str:
-    """NMI's halves, with the class counts and the noise share behind them (segmentation_scores' dict)."""
-    return (f"{scores['homogeneity']:.3f} / {scores['completeness']:.3f} ({scores['classes']} classes for "
-            f"{scores['true_classes']} places, {100 * scores['noise_fraction']:.1f} % noise)")
+def homogeneity_rows(scores: dict) -> list[tuple[str, str]]:
+    """NMI's halves, and the class counts and noise share behind them (segmentation_scores' dict)."""
+    return [("  homogeneity / completeness", f"{scores['homogeneity']:.3f} / {scores['completeness']:.3f}"),
+            ("  classes / true places", f"{scores['classes']} / {scores['true_classes']} "
+                                        f"({100 * scores['noise_fraction']:.1f} % noise)")]
 
 
 def segmentation_rows(truth: dict) -> list[tuple[str, str]]:
@@ -145,7 +147,7 @@ def segmentation_rows(truth: dict) -> list[tuple[str, str]]:
         if truth.get(key):
             rows.append((name, f"{truth[key]['ari']:.3f} / {truth[key]['nmi']:.3f}"))
         if key == "segmentation" and truth.get(key, {}).get("homogeneity") is not None:
-            rows.append(("  homogeneity / completeness", homogeneity_text(truth[key])))
+            rows += homogeneity_rows(truth[key])
     visits = truth.get("place_visits")
     if visits:
         rows.append(("place visits with a key-place", f"{visits['with_selected']} / {visits['visits']}"))
