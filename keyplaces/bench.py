@@ -70,7 +70,7 @@ def merge(base: dict, extra: dict) -> dict:
 def resolve_configurations(names: list[str]) -> list[BenchConfiguration]:
     unknown = [n for n in names if n not in CONFIGURATIONS]
     if unknown:
-        raise ConfigError(f"bench configuration(s) {', '.join(unknown)}: expected some of {', '.join(CONFIGURATIONS)}")
+        raise ConfigError(f"--variants {', '.join(unknown)}: expected some of {', '.join(CONFIGURATIONS)}")
     return [CONFIGURATIONS[n] for n in names]
 
 

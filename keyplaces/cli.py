@@ -9,12 +9,22 @@ from typing import Annotated, Optional
 
 import numpy as np
 import typer
+import typer.core
 from rich.console import Console
 from rich.table import Table
 
 import keyplaces
 from keyplaces.errors import KeyplacesError
 from keyplaces.logs import setup_logging
+
+
+def _type_of_valued_options(self, ctx):
+    """typer's help shows a flag's type (`--quiet <bool>`, `-v <int>`); a flag takes no value, so none."""
+    return None if self.is_flag or self.count else _display_type_rich(self, ctx)
+
+
+_display_type_rich = typer.core.TyperOption.display_type_rich
+typer.core.TyperOption.display_type_rich = _type_of_valued_options
 
 app = typer.Typer(
     name="keyplaces",
@@ -26,11 +36,21 @@ console = Console()
 err_console = Console(stderr=True)
 quiet_mode = {"on": False}  # --quiet also leaves out the end-of-command summary tables
 
-DataArg = Annotated[Path, typer.Argument(help="dataset folder, video or bag; see `keyplaces info --help`")]
+DataArg = Annotated[Path, typer.Argument(help="dataset folder, video or bag; the formats: `keyplaces info --help`")]
 FormatOpt = Annotated[Optional[str], typer.Option("--format", "-f", help="loader name; detected when omitted")]
 CalibOpt = Annotated[Optional[Path], typer.Option(
     "--calib", help="calibration YAML (fx, fy, cx, cy, optional distortion, rate_hz, timestamps) for an image "
     "folder, video, rosbag without CameraInfo or TUM sequence")]
+
+
+def _more_verbose(value: int) -> int:
+    if value:
+        setup_logging(value)
+    return value
+
+
+VerboseOpt = Annotated[int, typer.Option("--verbose", "-v", count=True, callback=_more_verbose,
+                                         help="more log output (-vv: debug), here or before the command")]
 LoaderOpt = Annotated[Optional[list[str]], typer.Option(
     "--option", "-O", help="loader option KEY=VALUE, repeatable (e.g. -O left_topic=/cam0/image_raw)")]
 
@@ -88,7 +108,10 @@ def root(
 
 @app.command()
 @user_errors
-def info(data: DataArg, format: FormatOpt = None, calib: CalibOpt = None, option: LoaderOpt = None) -> None:
+def info(
+    data: Annotated[Path, typer.Argument(help="dataset folder, video or bag (the formats are listed above)")],
+    format: FormatOpt = None, calib: CalibOpt = None, option: LoaderOpt = None, verbose: VerboseOpt = 0,
+) -> None:
     """Describe a sequence: format, frames, resolution, rate, calibration, ground truth.
 
     Formats: kitti (sequences/NN with calib.txt), tum (rgb.txt, depth.txt), euroc (mav0/cam0),
@@ -135,7 +158,12 @@ def run(
     checkpoint_every: Annotated[Optional[int], typer.Option(
         "--checkpoint-every", min=1, help="write OUT/map.kpmap (atomically) every N frames and after the last")] = None,
     resume: Annotated[Optional[Path], typer.Option(
-        "--resume", help="continue the run saved in this map file (its config) with the frames after its last")] = None,
+        "--resume", help="continue the run saved in this map file (its config) with the frames after its last; "
+        "the frames are the ones --start/--stride/--limit select now (default: all)")] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="replace the earlier run in --out (its files are removed only once this run has "
+        "succeeded); without it such a folder is refused")] = False,
+    verbose: VerboseOpt = 0,
 ) -> None:
     """Run keyplaces on a sequence and write a results folder."""
     from keyplaces.config import load_config
@@ -161,7 +189,8 @@ def run(
 
     live_view = LiveView(enabled=live is not None, sink=live or "spawn")
     result = Pipeline(data if data is not None else Path("synthetic"), out, cfg, progress=progress,
-                      live_view=live_view, checkpoint_every=checkpoint_every, resume=resume).run()
+                      live_view=live_view, checkpoint_every=checkpoint_every, resume=resume,
+                      overwrite=overwrite).run()
     if timestamped:
         link_latest(result.out_dir)
     if not quiet_mode["on"]:
@@ -172,8 +201,10 @@ def run(
 
 
 def _resume_config(resume: Path, config: Path | None, dataset: dict):
-    """The config saved in a map file; of the dataset options only --limit may change (the frames
-    before the map's last one must be the same frames)."""
+    """The config saved in a map file, with the frame selection given now: --start and --stride
+    (default 0 and 1) must be the map's, as the frames before its last one must be the same frames;
+    --limit is the one given, none for all the frames (the Pipeline refuses one that ends before the
+    map's last frame)."""
     from keyplaces.config import config_from_dict
     from keyplaces.errors import ConfigError
     from keyplaces.map_state import read_map_header
@@ -182,11 +213,15 @@ def _resume_config(resume: Path, config: Path | None, dataset: dict):
         raise ConfigError(f"--resume {resume}: the run continues with the config saved in the map; drop --config")
     saved = read_map_header(resume)["config"]
     for key, value in dataset.items():
-        if key != "limit" and saved["dataset"].get(key) != value:
+        if key not in ("start", "stride", "limit") and saved["dataset"].get(key) != value:
             raise ConfigError(f"--resume {resume}: dataset {key} {value!r} differs from the saved run's "
                               f"{saved['dataset'].get(key)!r}")
-    if "limit" in dataset:
-        saved["dataset"]["limit"] = dataset["limit"]
+    for key, default in (("start", 0), ("stride", 1)):
+        given, before = dataset.get(key, default), saved["dataset"].get(key) or default
+        if given != before:
+            raise ConfigError(f"--resume {resume}: --{key} {given} selects other frames than the map's "
+                              f"--{key} {before}; give --{key} {before}")
+    saved["dataset"]["limit"] = dataset.get("limit")
     return config_from_dict(saved, f"{resume} (saved config)")
 
 
@@ -232,6 +267,7 @@ def synth(
     illumination: Annotated[Optional[str], typer.Option(help='"constant" or "daynight"')] = None,
     noise: Annotated[Optional[float], typer.Option(help="sensor noise sigma, grey levels")] = None,
     depth: Annotated[bool, typer.Option(help="write depth/ (16-bit PNG, millimetres)")] = True,
+    verbose: VerboseOpt = 0,
 ) -> None:
     """Render the synthetic world into the KITTI layout (images, calib, times, poses, place labels, depth)."""
     from rich.progress import Progress
@@ -260,16 +296,26 @@ def eval_results(
     gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (KITTI, TUM or EuRoC); "
                                                "default: the run's sequence")] = None,
     align: Annotated[str, typer.Option(help="auto (sim3 for mono, else se3), se3, sim3, origin or none")] = "auto",
+    calib: Annotated[Optional[Path], typer.Option(
+        "--calib", help="the run's calibration YAML, where it has moved since the run (default: the one "
+        "config.yaml records)")] = None,
+    verbose: VerboseOpt = 0,
 ) -> None:
-    """Score a results folder against ground truth (ATE, RPE, KITTI metric) and write eval.json."""
+    """Score a results folder against ground truth (ATE, RPE, KITTI metric) and write eval.json.
+
+    Without ground truth (a folder of images, a video) it gives the run's own figures (key-places,
+    loops, memory, time) and says that the trajectory errors need --gt FILE."""
     from keyplaces.evaluation.config import EvaluationConfig
     from keyplaces.evaluation.report import evaluation_table, run_figures_table
     from keyplaces.evaluation.results_folder import evaluate_results_folder
 
     if align not in ("auto", "se3", "sim3", "origin", "none"):
         raise typer.BadParameter(f"--align {align!r}: expected auto, se3, sim3, origin or none")
-    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align))
-    console.print(evaluation_table(report))
+    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align), calibration=calib)
+    if report["trajectories"]:
+        console.print(evaluation_table(report))
+    else:
+        console.print(f"no trajectory errors: {report['ground_truth_note']}", highlight=False, soft_wrap=True)
     console.print(run_figures_table(report))
     console.print(f"written {results / 'eval.json'}")
 
@@ -281,11 +327,15 @@ def report(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="HTML file (default RESULTS/report.html)")] = None,
     gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (default: the folder's "
                                                "groundtruth.*, else the run's sequence)")] = None,
+    calib: Annotated[Optional[Path], typer.Option(
+        "--calib", help="the run's calibration YAML, where it has moved since the run (default: the one "
+        "config.yaml records)")] = None,
+    verbose: VerboseOpt = 0,
 ) -> None:
     """Write one self-contained HTML page: trajectory, place recognition, topics, key-places, times, Tables I-II."""
     from keyplaces.report import build_report
 
-    console.print(f"written {build_report(results, out, gt)}")
+    console.print(f"written {build_report(results, out, gt, calibration=calib)}")
 
 
 def _split_list(values: list[str] | None) -> list[str]:
@@ -314,9 +364,9 @@ def _seed_list(text: str | None) -> list[int]:
 def bench(
     sequences: Annotated[Optional[list[str]], typer.Option(
         "--sequences", "-s", help='dataset paths or "synthetic", repeatable or comma separated')] = None,
-    configs: Annotated[Optional[list[str]], typer.Option(
-        "--configs", help="ours, fixed-interval, kmeans-vocabulary, lda-topics (default: all), repeatable or "
-        "comma separated")] = None,
+    variants: Annotated[Optional[list[str]], typer.Option(
+        "--variants", "--configs", help="system variants to compare: ours, fixed-interval, kmeans-vocabulary, "
+        "lda-topics (default: all), repeatable or comma separated (--configs: the old spelling)")] = None,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config every run starts from")] = None,
     world_seeds: Annotated[Optional[str], typer.Option(
         "--world-seeds", help='run "synthetic" once per world seed, e.g. 0,1,2 or 0-4, and print mean and '
@@ -325,6 +375,7 @@ def bench(
     ray: Annotated[Optional[str], typer.Option("--ray", help='Ray cluster address, or "local" to start a local '
                                                "instance (needs the extra keyplaces\\[ray])")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="bench folder (default results/bench/<timestamp>)")] = None,
+    verbose: VerboseOpt = 0,
 ) -> None:
     """Run sequences x configurations, print one comparison table, write bench.csv and bench.json."""
     from keyplaces.bench import (CONFIGURATIONS, bench_table, check_sequences, over_world_seeds, run_bench,
@@ -345,7 +396,7 @@ def bench(
         if not quiet_mode["on"]:
             err_console.print(f"done: {job['sequence']} under {job['run_configuration']} -> {job['out_dir']}")
 
-    rows = run_bench(sequence_list, _split_list(configs) or list(CONFIGURATIONS), out, base, jobs, ray, done)
+    rows = run_bench(sequence_list, _split_list(variants) or list(CONFIGURATIONS), out, base, jobs, ray, done)
     # piped into a file the table keeps its columns instead of squeezing into 80 characters
     printer = console if console.is_terminal else Console(width=200)
     printer.print(bench_table(rows))
@@ -361,6 +412,7 @@ def config_command(
     dump: Annotated[bool, typer.Option("--dump", help="print the default configuration, documented")] = False,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="print this YAML config resolved "
                                                    "over the defaults")] = None,
+    verbose: VerboseOpt = 0,
 ) -> None:
     """Print the configuration: the documented defaults (--dump) or a file resolved over them (-c)."""
     from keyplaces.config import load_config

@@ -114,6 +114,7 @@ def mapping_system_state(system) -> tuple[dict, dict[str, np.ndarray]]:
         "snapshots": [{"window_index": s.window_index, "region": list(s.region), "selected_ids": s.selected_ids}
                       for s in system.snapshots_],
         "vocabulary_updates": system.vocabulary_updates_,
+        "place_windows": system.place_windows_,
         "n_topic_updates": system._n_topic_updates,
         "finished": system._finished,
         "graph_lag_keyframes": system.graph_lag_keyframes,
@@ -226,6 +227,7 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
             region=tuple(s["region"]), selected_ids=list(s["selected_ids"])))
     system.fallback_links_ = list(meta["fallback_links"])
     system.vocabulary_updates_ = [dict(u) for u in meta["vocabulary_updates"]]
+    system.place_windows_ = [dict(w) for w in meta.get("place_windows", [])]
     system._n_topic_updates = int(meta["n_topic_updates"])
     system._finished = bool(meta["finished"])
     system.graph_lag_keyframes = int(meta["graph_lag_keyframes"])

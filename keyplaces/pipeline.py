@@ -15,7 +15,7 @@ import numpy as np
 
 import keyplaces
 from keyplaces.config import KeyplacesConfig, dump_config
-from keyplaces.errors import StateFileError
+from keyplaces.errors import ConfigError, StateFileError
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import contact_sheet as place_contact_sheet
 from keyplaces.evaluation import (
@@ -31,9 +31,12 @@ from keyplaces.loopclosure.closer import LoopCandidate
 from keyplaces.liveview import LiveView
 from keyplaces.places.figures import plot_windows
 from keyplaces.pointcloud import write_point_cloud
-from keyplaces.results import atomic_write_text, write_json, write_trajectories
+from keyplaces.results import (CHECKPOINT_NAME, abandon_staging, atomic_write_text, prepare_results_folder,
+                               replace_run_files, write_json, write_trajectories)
 from keyplaces.sequence import Sequence
+from keyplaces.places import make_place_discovery
 from keyplaces.system import MappingSystem, build_mapping_system
+from keyplaces.topics import make_topic_model
 from keyplaces.timing import StageTimer
 
 log = logging.getLogger(__name__)
@@ -41,8 +44,6 @@ log = logging.getLogger(__name__)
 # An accepted loop is true when its measured relative pose agrees with the ground truth's this well.
 LOOP_TRUE_TRANSLATION_M = 0.5
 LOOP_TRUE_ROTATION_DEG = 5.0
-# The checkpoint a run writes into its results folder (`keyplaces run --checkpoint-every N`).
-CHECKPOINT_NAME = "map.kpmap"
 
 
 @dataclass
@@ -54,14 +55,21 @@ class RunResult:
 class Pipeline:
     def __init__(self, data: str | Path, out_dir: str | Path, config: KeyplacesConfig,
                  progress: bool = True, live_view: LiveView | None = None, checkpoint_every: int | None = None,
-                 resume: str | Path | None = None):
-        """checkpoint_every: write out_dir/map.kpmap (atomically) every this many frames and after the
+                 resume: str | Path | None = None, overwrite: bool = False):
+        """checkpoint_every: write map.kpmap (atomically) every this many frames and after the
         last frame (before the stages are flushed). resume: a map file to continue from: the frames
-        after its last one are processed (config: pass the map's own, see keyplaces.map_state)."""
+        after its last one are processed (config: pass the map's own, see keyplaces.map_state).
+
+        An out_dir that holds an earlier run's files (`keyplaces.results.RUN_FILES`) is refused unless
+        `overwrite`, or unless `resume` is that folder's own map.kpmap (the run going on). Then the
+        new run is written into a folder inside it (`.incoming-*`) and replaces the earlier run's
+        files only when it has succeeded: a run that fails leaves the earlier results as they were."""
         self.data = data
         self.checkpoint_every = checkpoint_every
         self.resume = None if resume is None else Path(resume)
         self.out_dir = Path(out_dir)
+        self.overwrite = overwrite
+        self.write_dir = self.out_dir  # where the files go: out_dir, or a staging folder inside it
         self.config = config
         self.progress = progress
         self.live_view = live_view if live_view is not None else LiveView()  # disabled: a no-op
@@ -72,10 +80,19 @@ class Pipeline:
 
     def run(self) -> RunResult:
         t0 = time.perf_counter()
-        for step in (self.open_sequence, self.write_config, self.process_frames, self.write_results):
-            step()
-        self.summary["wall_time_s"] = time.perf_counter() - t0
-        write_json(self.out_dir / "summary.json", self.summary)
+        self.write_dir = prepare_results_folder(self.out_dir, self.overwrite, self.resume)
+        try:
+            for step in (self.open_sequence, self.write_config, self.warm_up, self.process_frames,
+                         self.write_results):
+                step()
+            self.summary["wall_time_s"] = time.perf_counter() - t0
+            write_json(self.write_dir / "summary.json", self.summary)
+        except BaseException:
+            if self.write_dir != self.out_dir:
+                abandon_staging(self.write_dir, self.out_dir)
+            raise
+        if self.write_dir != self.out_dir:
+            replace_run_files(self.write_dir, self.out_dir)
         return RunResult(self.out_dir, self.summary)
 
     def open_sequence(self) -> None:
@@ -86,8 +103,14 @@ class Pipeline:
         self.sequence = open_sequence(self.data, ds.format, ds.start, ds.stride, ds.limit, **options)
 
     def write_config(self) -> None:
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.out_dir / "config.yaml", dump_config(self.config))
+        atomic_write_text(self.write_dir / "config.yaml", dump_config(self.config))
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the topic model's and the clustering's kernels before
+        the timed stages, so their times are the algorithm's; the one-off cost is `warm_up_s`."""
+        t0 = time.perf_counter()
+        warm_up_kernels(self.config)
+        self.summary["warm_up_s"] = time.perf_counter() - t0
 
     def process_frames(self) -> None:
         seq = self.sequence
@@ -96,6 +119,10 @@ class Pipeline:
             if self.system._finished:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)
+            if self.system.last_frame >= len(seq):
+                raise ConfigError(f"--resume {self.resume}: the map holds frames up to {self.system.last_frame}, "
+                                  f"but the frames selected end at {len(seq) - 1}; select at least "
+                                  f"{self.system.last_frame + 2} frames (--limit) to continue it")
         else:
             self.system = build_mapping_system(self.config, seq.calibration)
         first = self.system.last_frame + 1
@@ -114,7 +141,7 @@ class Pipeline:
 
     def _checkpoint(self) -> None:
         with self.timer.stage("checkpoint"):
-            self.system.save(self.out_dir / CHECKPOINT_NAME)
+            self.system.save(self.write_dir / CHECKPOINT_NAME)
 
     def _frames(self, seq: Sequence, first: int = 0):
         """Frames first.. of `seq`, read under the timer's 'read' stage, with a progress bar when asked."""
@@ -142,7 +169,7 @@ class Pipeline:
                 bar.update(task, advance=1, rate=i / max(time.perf_counter() - t0, 1e-9))
 
     def write_results(self) -> None:
-        seq, system, out = self.sequence, self.system, self.out_dir
+        seq, system, out = self.sequence, self.system, self.write_dir
         n = len(seq)
         odometry = np.full((n, 4, 4), np.nan)
         optimised = np.full((n, 4, 4), np.nan)
@@ -180,16 +207,25 @@ class Pipeline:
             "time_per_stage": self.timer.summary(),
             "loop_closure_time": system.loop_timer.summary(),
         })
-        if not self.summary["keyframes"]:
-            # Nothing downstream ran; say why here rather than leave a folder of empty results to decode.
-            if seq.calibration.sensor.value == "mono":
-                why = (f"monocular initialisation never found {system.front_end.config.mono.init_min_parallax_px:g} "
-                       "px of parallax (a camera that barely moves, or too few keypoints followed)")
-            else:
-                why = "every frame had too few keypoints, or too few with depth, to start a map"
-            log.warning("%s: no keyframe in %d frames: %s", seq.name, n, why)
+        if not self.summary["key_places"]:
+            # Say why here rather than leave a folder of empty results to decode.
+            self.summary["no_key_place_reason"] = self._no_keyplace_reason()
+            if not self.summary["keyframes"]:
+                log.warning("%s: %s", seq.name, self.summary["no_key_place_reason"])
         if seq.gt_poses is not None or seq.gt_place_labels is not None:
             self.summary["ground_truth"] = evaluate_against_ground_truth(seq, system, odometry, optimised)
+
+    def _no_keyplace_reason(self) -> str:
+        """Why the run selected no key-place, from what the stages return (see `no_keyplace_reason`)."""
+        system, seq = self.system, self.sequence
+        if seq.calibration.sensor.value == "mono":
+            no_keyframe = (f"monocular initialisation never found "
+                           f"{system.front_end.config.mono.init_min_parallax_px:g} px of parallax "
+                           "(a camera that barely moves, or too few keypoints followed)")
+        else:
+            no_keyframe = "every frame had too few keypoints, or too few with depth, to start a map"
+        return no_keyplace_reason(len(seq), len(system.front_end.keyframes), system.place_windows_,
+                                  self.config.topics.window, system.discovery.clustering, no_keyframe)
 
     def _measured(self, measured: np.ndarray, n: int) -> np.ndarray:
         out = np.zeros(n, dtype=bool)
@@ -242,12 +278,62 @@ class Pipeline:
         if records:
             frames = [r.keyplace.representative_id for r in records]
             images = [self.sequence[f].left for f in frames]
-            captions = [f"#{r.keyplace.id} frame {f}" for r, f in zip(records, frames)]
-            write_png(self.out_dir / "keyplaces.png", contact_sheet(images, captions))
+            captions = [f"#{r.keyplace.id} place {g} frame {f}"
+                        for r, g, f in zip(records, self.system.place_groups(), frames)]
+            write_png(self.write_dir / "keyplaces.png", contact_sheet(images, captions))
         if self.system.snapshots_:
-            plot_windows(self.system.snapshots_, self.out_dir / "topics.png", title=self.sequence.name)
+            full_windows = sum(w["documents"] >= self.config.topics.window for w in self.system.place_windows_)
+            plot_windows(self.system.snapshots_, self.write_dir / "topics.png", title=self.sequence.name,
+                         total_windows=full_windows)
         if self.sequence.gt_place_labels is not None:
-            place_contact_sheet(self.sequence, self.out_dir / "places_gt.png")
+            place_contact_sheet(self.sequence, self.write_dir / "places_gt.png")
+
+
+def warm_up_kernels(config: KeyplacesConfig) -> None:
+    """Run the configured topic model and place discovery on a short made-up stream (a window, two
+    fold-ins and a growing vocabulary), so numba compiles, or loads from its cache, the kernels they
+    use with the run's array types, and scikit-learn's HDBSCAN path is checked, before any stage is
+    timed."""
+    import scipy.sparse as sp
+
+    places = config.places
+    window = max(32, 3 * places.min_cluster_size, 3 * places.min_pts)
+    fold_in = max(window // 4, 1)
+    topics = config.topics.model_copy(update={"window": window, "fold_in": fold_in, "initial_size": None})
+    model = make_topic_model(topics, config.seed)
+    discovery = make_place_discovery(places, fold_in)
+    rng = np.random.default_rng(0)
+    n_docs = window + 2 * fold_in
+    for i in range(n_docs):
+        n_words = 40 + i  # new words arrive as a vocabulary grows
+        bag = sp.csr_matrix(rng.poisson(0.5, size=(1, n_words)).astype(np.float64))
+        done = len(model.updates_) if model.is_fitted else 0
+        model.partial_fit(bag, [i])
+        if model.is_fitted and len(model.updates_) > done:
+            discovery.update(model.p_z_d_, model.doc_ids_, model.window_start_, counts=model.X_)
+    discovery.finish()
+
+
+def no_keyplace_reason(frames: int, keyframes: int, place_windows: list[dict], window: int, clustering: str,
+                       no_keyframe: str) -> str:
+    """One line saying why a run of `frames` frames selected no key-place. place_windows:
+    MappingSystem.place_windows_ ({window, documents, classes} per clustered window); window: the
+    topic model's window size; no_keyframe: why the front end made no keyframe, when it made none."""
+    if keyframes == 0:
+        return f"no keyframe in {frames} frames: {no_keyframe}"
+    short = f"; the sequence is shorter than one topic window ({frames} of {window} frames)" if frames < window else ""
+    if not place_windows:
+        return f"the topic model completed no window in {frames} frames{short}"
+    noise = [w for w in place_windows if w["classes"] == 0]
+    if len(noise) == len(place_windows):
+        if len(noise) == 1:
+            return (f"window {noise[0]['window']}: {clustering.upper()} left all {noise[0]['documents']} "
+                    f"documents as noise{short}")
+        return f"all {len(noise)} windows: {clustering.upper()} left every document as noise{short}"
+    found = [w for w in place_windows if w["classes"]]
+    return (f"{len(found)} of {len(place_windows)} windows found classes ({sum(w['classes'] for w in found)} in all), "
+            f"but none was selected (none began in its window's selection region, or each ran on to its "
+            f"window's newest frame){short}")
 
 
 def evaluate_against_ground_truth(seq: Sequence, system: MappingSystem, odometry: np.ndarray,

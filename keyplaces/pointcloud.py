@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from keyplaces.results import file_mode
+
 
 def import_open3d():
     try:
@@ -51,6 +53,7 @@ def write_point_cloud(path: str | Path, points_w: np.ndarray, colours: np.ndarra
     try:
         if not o3d.io.write_point_cloud(tmp, cloud, write_ascii=False):
             raise OSError(f"open3d could not write {path}")
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from keyplaces.evaluation.errors import EvaluationError
-from keyplaces.evaluation.report import segmentation_rows
+from keyplaces.evaluation.report import kitti_figure, segmentation_rows
 from keyplaces.evaluation.results_folder import (evaluate_results_folder, ground_truth_in_folder, read_json_file,
                                                  read_keyplaces, read_loop_candidates, read_yaml_file)
 from keyplaces.results import atomic_write_text
@@ -258,7 +258,8 @@ def summary_rows(summary: dict, evaluation: dict | None) -> list[list]:
     for name, result in ((evaluation or {}).get("trajectories") or {}).items():
         rows.append([f"ATE rmse {name} (m)", result["ate_m"]["rmse"]])
         rows.append([f"RPE trans rmse {name} (m)", result["rpe"]["translation_m"]["rmse"]])
-        rows.append([f"KITTI t_err {name} (%)", result.get("kitti", {}).get("t_err_percent")])
+        if "t_err_percent" in result.get("kitti", {}):
+            rows.append([f"KITTI t_err {name} (%)", kitti_figure(result["kitti"], "t_err_percent")])
     if truth.get("loop_precision") is not None:
         recall = (truth.get("loop_recall") or {}).get("recall")
         rows.append(["loop precision / recall (measured pose vs ground truth)",
@@ -270,8 +271,10 @@ def summary_rows(summary: dict, evaluation: dict | None) -> list[list]:
     return rows
 
 
-def build_report(results_dir: str | Path, out_path: str | Path | None = None, gt_path: str | Path | None = None) -> Path:
-    """Write the HTML report of a results folder (default `<results>/report.html`); returns its path."""
+def build_report(results_dir: str | Path, out_path: str | Path | None = None, gt_path: str | Path | None = None,
+                 calibration: str | Path | None = None) -> Path:
+    """Write the HTML report of a results folder (default `<results>/report.html`); returns its path.
+    calibration: the run's calibration file where it has moved (see evaluate_results_folder)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -284,7 +287,9 @@ def build_report(results_dir: str | Path, out_path: str | Path | None = None, gt
     keyplaces = read_keyplaces(results_dir) or []
     loops = read_loop_candidates(results_dir) or []
     try:
-        evaluation, evaluation_note = evaluate_results_folder(results_dir, gt_path, write=False), ""
+        evaluation = evaluate_results_folder(results_dir, gt_path, write=False, calibration=calibration)
+        evaluation_note = (f"not evaluated against ground truth: {evaluation['ground_truth_note']}"
+                           if evaluation.get("ground_truth_note") else "")
     except EvaluationError as exc:
         evaluation, evaluation_note = None, f"not evaluated against ground truth: {exc}"
     name = (summary.get("sequence") or {}).get("name", results_dir.name)

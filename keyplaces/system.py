@@ -73,14 +73,15 @@ class MappingSystem:
     graph_lag_keyframes: a keyframe enters the pose graph when this many newer keyframes exist
     (the bundle-adjustment window, after which its pose relative to its neighbour is final).
     fallback_covariance: (6, 6) covariance of a keyframe link the front end gave none for.
-    snapshot_windows: how many consecutive windows (from the first full one) are kept for the
-    figure of topic evolution.
+    snapshot_windows: how many full windows are kept for the figure of topic evolution, evenly
+    spaced over the run: when one more would exceed it, every other one is dropped and the spacing
+    doubles (the first full window always stays).
     """
 
     def __init__(self, calibration: Calibration, front_end: FrontEnd, vocabulary: OnlineVocabulary,
                  topic_model: IncrementalPLSI, discovery: PlaceDiscovery, loop_closer: LoopCloser,
                  graph: PoseGraph | SparsePoseGraph, graph_lag_keyframes: int, fallback_covariance: np.ndarray,
-                 snapshot_windows: int = 4):
+                 snapshot_windows: int = 12):
         self.calibration = calibration
         self.front_end = front_end
         self.vocabulary = vocabulary
@@ -97,6 +98,8 @@ class MappingSystem:
         self.state = MappingState()
         self.keyplaces_: list[KeyPlaceRecord] = []
         self.snapshots_: list[WindowSnapshot] = []
+        # per clustered window: {window, documents, classes}; says why a run found no key-place
+        self.place_windows_: list[dict] = []
         self.vocabulary_updates_: list[dict] = []
         self._n_topic_updates = 0
         self._keyframe_data: dict[int, KeyframeData] = {}
@@ -211,11 +214,23 @@ class MappingSystem:
         model = self.topic_model
         with self.timer.stage("places"):
             selected = self.discovery.update(model.p_z_d_, model.doc_ids_, model.window_start_, counts=model.X_)
-        full = len(model.doc_ids_) >= model.window
-        if full and len(self.snapshots_) < self.snapshot_windows:
-            self.snapshots_.append(self.discovery.window_snapshot())
+        classes = self.discovery.classes_ if len(model.doc_ids_) else np.zeros(0, dtype=np.int64)
+        self.place_windows_.append({"window": self.discovery.n_windows_ - 1, "documents": int(len(model.doc_ids_)),
+                                    "classes": int(classes.max(initial=-1)) + 1})
+        if len(model.doc_ids_) >= model.window:
+            self._keep_snapshot()
         self._forget_keyframe_data(int(model.doc_ids_[0]))
         return selected
+
+    def _keep_snapshot(self) -> None:
+        kept = self.snapshots_
+        spacing = kept[1].window_index - kept[0].window_index if len(kept) > 1 else 1
+        snapshot = self.discovery.window_snapshot()
+        if kept and snapshot.window_index - kept[-1].window_index < spacing:
+            return
+        kept.append(snapshot)
+        if len(kept) > self.snapshot_windows:
+            self.snapshots_ = kept[::2]
 
     def _forget_keyframe_data(self, oldest_frame_in_window: int) -> None:
         """Keyframes older than the window can no longer represent a key-place."""
@@ -372,6 +387,7 @@ class MappingSystem:
             "vocabulary": {"words": self.vocabulary.n_words, "version": self.vocabulary.version,
                            "memory_bytes": self.vocabulary.memory_bytes(), "updates": self.vocabulary_updates_},
             "topic_windows": len(self.topic_model.updates_) if self.topic_model.is_fitted else 0,
+            "place_windows": self.place_windows_,
             "topic_updates": [{"kind": u["kind"], "n_docs": u["n_docs"], "seconds": u["seconds"]}
                               for u in (self.topic_model.updates_ if self.topic_model.is_fitted else [])],
             "loops": {"candidates": len(loops), "accepted": sum(c.accepted for c in loops),

@@ -21,7 +21,8 @@ import scipy.sparse as sp
 
 from keyplaces.loopclosure.config import LoopClosureConfig, get_verifier
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph
-from keyplaces.loopclosure.verification import WEAK_GEOMETRY, KeyframeData, LoopVerifier
+from keyplaces.loopclosure.verification import (INCONSISTENT_WITH_GRAPH, NOT_A_GRAPH_NODE, REMOVED_AFTER_OPTIMISATION,
+                                                WEAK_GEOMETRY, KeyframeData, LoopVerifier)
 from keyplaces.types import Calibration
 
 log = logging.getLogger(__name__)
@@ -61,7 +62,9 @@ class LoopCandidate:
     views that were matched. T_candidate_query: (4, 4) the verified pose of the query keyframe in
     the candidate keyframe's frame, None when the geometric check found none. translation_sigma_m:
     how well the check's inliers fix that pose's translation (`Verification.translation_sigma_m`),
-    None when it got no pose that far. chi2: the pose's innovation against the graph's estimate.
+    None when it got no pose that far. chi2: the pose's innovation against the graph's estimate;
+    residual_chi2: the loop factor's residual when optimisation removed it. reason: "accepted" or a
+    fixed category (keyplaces.loopclosure.verification), the figures behind it in their own fields.
     same_place: the two key-places are verified views of one place, which joins their place
     groups: an accepted loop, or a check whose pose its inliers fix too loosely for a loop factor
     (WEAK_GEOMETRY) but which agrees with the graph within the innovation gate. On the 5-area world
@@ -79,6 +82,7 @@ class LoopCandidate:
     accepted: bool = False
     reason: str = ""
     chi2: float | None = None
+    residual_chi2: float | None = None
     translation_sigma_m: float | None = None
     T_candidate_query: np.ndarray | None = None
     same_place: bool = False
@@ -190,7 +194,7 @@ class LoopCloser:
                                       other.keyframe_frame, float(scores[i]))
             results.append(candidate)
             if other.node_id not in pose_graph or entry.node_id not in pose_graph:
-                candidate.reason = "not a pose-graph node"
+                candidate.reason = NOT_A_GRAPH_NODE
                 continue
             check = self.verifier.verify(entry.keyframe, other.keyframe, self.calibration)
             candidate.n_matches, candidate.n_inliers = check.n_matches, check.n_inliers
@@ -207,7 +211,7 @@ class LoopCloser:
                                         and candidate.chi2 <= self.innovation_chi2)
                 continue
             if candidate.chi2 > self.innovation_chi2:
-                candidate.reason = f"inconsistent with the graph (innovation chi2 {candidate.chi2:.1f})"
+                candidate.reason = INCONSISTENT_WITH_GRAPH
                 continue
             factor = pose_graph.add_loop(other.node_id, entry.node_id, check.T_candidate_query, check.covariance,
                                          robust=self.robust_kernel, k=self.robust_k)
@@ -218,7 +222,7 @@ class LoopCloser:
             for removed in pose_graph.prune_inconsistent_loops(self.residual_chi2, self.max_extra_iterations):
                 rejected = self._loop_factors.pop(removed.factor_id)
                 rejected.accepted = rejected.same_place = False
-                rejected.reason = f"removed after optimisation (residual chi2 {removed.chi2:.1f})"
+                rejected.reason, rejected.residual_chi2 = REMOVED_AFTER_OPTIMISATION, float(removed.chi2)
         self.map.add(entry)
         self.candidates_.extend(results)
         for c in results:

@@ -19,7 +19,7 @@ from keyplaces.types import Calibration
 
 logger = logging.getLogger(__name__)
 
-# Why a candidate was rejected (Verification.reason); "accepted" otherwise.
+# Why a candidate was rejected (Verification.reason), a fixed category; "accepted" otherwise.
 ACCEPTED = "accepted"
 TOO_FEW_FEATURES = "too_few_features"
 TOO_FEW_MATCHES = "too_few_matches"
@@ -27,6 +27,10 @@ PNP_FAILED = "pnp_failed"
 TOO_FEW_INLIERS = "too_few_inliers"
 ILL_CONDITIONED = "ill_conditioned"
 WEAK_GEOMETRY = "weak_geometry"
+# ... and why the loop closer turned away a verified pose (LoopCandidate.reason; the figure is its own field)
+NOT_A_GRAPH_NODE = "not_a_graph_node"
+INCONSISTENT_WITH_GRAPH = "inconsistent_with_graph"        # LoopCandidate.chi2 over the innovation gate
+REMOVED_AFTER_OPTIMISATION = "removed_after_optimisation"  # LoopCandidate.residual_chi2 over its gate
 
 
 @dataclass

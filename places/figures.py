@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -9,32 +10,54 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
 from keyplaces.places.discovery import WindowSnapshot
+from keyplaces.results import atomic_write_bytes
+
+NOISE_COLOUR = (0.8, 0.8, 0.8, 1.0)
 
 
-def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str | None = None) -> Path:
-    """PNG at `path`: per window, p(z|d) of each frame as stacked areas (top) and the contiguous
-    classes as coloured bars (bottom, grey = noise), the selection region shaded orange and the
-    key-places the window selected marked. Returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    n = len(snapshots)
-    fig, axes = plt.subplots(2, max(n, 1), figsize=(4.2 * max(n, 1), 5.0), squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 1]})
+def evenly_chosen(snapshots: list[WindowSnapshot], at_most: int) -> list[WindowSnapshot]:
+    """At most `at_most` of the snapshots, evenly spaced, the first and the last among them."""
+    if len(snapshots) <= at_most:
+        return list(snapshots)
+    picks = np.unique(np.round(np.linspace(0, len(snapshots) - 1, at_most)).astype(int))
+    return [snapshots[i] for i in picks]
+
+
+def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str | None = None,
+                 total_windows: int | None = None, columns: int = 4, at_most: int = 12) -> Path:
+    """PNG at `path` (written atomically): per window, p(z|d) of each frame as stacked areas (one
+    colour per topic, top) and the contiguous classes as coloured bars (bottom, grey = noise), the
+    selection region shaded orange and the key-places the window selected marked, with a legend.
+    At most `at_most` windows, evenly chosen, `columns` to a row; `total_windows` (the run's count)
+    is named in the title when it is more than the windows drawn. Returns the path."""
+    shown = evenly_chosen(snapshots, at_most)
+    n = max(len(shown), 1)
+    cols = min(columns, n)
+    rows = -(-n // cols)
+    fig = plt.figure(figsize=(4.2 * cols, 2.9 * rows + 0.9))
+    grid = fig.add_gridspec(2 * rows, cols, height_ratios=[3, 1] * rows)
     topic_colours = plt.get_cmap("tab20b")
     class_colours = plt.get_cmap("tab10")
-    for column, snap in enumerate(snapshots):
+    n_topics = 0
+    for i, snap in enumerate(shown):
+        row, column = divmod(i, cols)
+        top, bottom = fig.add_subplot(grid[2 * row, column]), fig.add_subplot(grid[2 * row + 1, column])
         frames = snap.doc_ids
-        top, bottom = axes[0, column], axes[1, column]
-        K = snap.p_z_d.shape[1]
-        top.stackplot(frames, snap.p_z_d.T, colors=[topic_colours(k % 20) for k in range(K)], linewidth=0)
+        n_topics = max(n_topics, snap.p_z_d.shape[1])
+        top.stackplot(frames, snap.p_z_d.T, colors=[topic_colours(k % 20) for k in range(snap.p_z_d.shape[1])],
+                      linewidth=0)
         top.set_ylim(0, 1)
+        top.set_xticklabels([])
         top.set_title(f"window {snap.window_index}: frames {frames[0]}-{frames[-1]}", fontsize=9)
         top.set_ylabel("p(z|d)" if column == 0 else "")
-        colours = [class_colours(c % 10) if c >= 0 else (0.8, 0.8, 0.8, 1.0) for c in snap.classes]
+        colours = [class_colours(c % 10) if c >= 0 else NOISE_COLOUR for c in snap.classes]
         bottom.bar(frames, np.ones(frames.size), width=1.0, color=colours, linewidth=0)
         bottom.set_yticks([])
-        bottom.set_xlabel("frame")
+        bottom.set_xlabel("frame", fontsize=8)
         start, stop = snap.region
         if stop > start:
             for ax in (top, bottom):
@@ -44,9 +67,20 @@ def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str |
             bottom.axvline(frame, color="black", linewidth=1.5)
         for ax in (top, bottom):
             ax.set_xlim(frames[0] - 0.5, frames[-1] + 0.5)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    legend = [Patch(color=topic_colours(0), label=f"p(z|d): one colour per topic ({n_topics} topics)"),
+              Patch(color=class_colours(0), label="a class (one colour each)"),
+              Patch(color=NOISE_COLOUR, label="noise"),
+              Patch(facecolor="orange", alpha=0.35, edgecolor="darkorange", label="selection region"),
+              Line2D([], [], color="black", linewidth=1.5, label="selected key-place")]
+    fig.legend(handles=legend, loc="lower center", ncol=len(legend), fontsize=8, frameon=False)
+    total = max(total_windows or 0, len(snapshots))
+    heading = [title] if title else []
+    if len(shown) < total:
+        heading.append(f"{len(shown)} of {total} windows, evenly spaced")
+    if heading:
+        fig.suptitle(" - ".join(heading), fontsize=10)
+    fig.tight_layout(rect=(0, 0.9 / (2.9 * rows + 0.9), 1, 1))
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    return path
+    return atomic_write_bytes(path, buffer.getvalue())

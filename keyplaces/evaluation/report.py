@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from rich.table import Table
+from rich.text import Text
+
+KITTI_SHORTEST_SEGMENT_M = 100.0  # the KITTI odometry metric's shortest segment
 
 
 def _fmt(value, digits: int = 4) -> str:
@@ -35,12 +38,27 @@ def evaluation_table(report: dict) -> Table:
     row("RPE delta", rpe_label)
     row("RPE trans rmse (m)", lambda r: r["rpe"]["translation_m"]["rmse"])
     row("RPE rot rmse (deg)", lambda r: r["rpe"]["rotation_deg"]["rmse"])
-    row("KITTI t_err (%)", lambda r: r["kitti"]["t_err_percent"])
-    row("KITTI r_err (deg/100 m)", lambda r: r["kitti"]["r_err_deg_per_100m"])
-    notes = {r["kitti"].get("note") for r in trajectories.values() if r["kitti"].get("note")}
+    row("KITTI t_err (%)", lambda r: kitti_figure(r["kitti"], "t_err_percent"))
+    row("KITTI r_err (deg/100 m)", lambda r: kitti_figure(r["kitti"], "r_err_deg_per_100m"))
+    notes = {r["kitti"].get("note") for r in trajectories.values()
+             if r["kitti"].get("note") and kitti_applies(r["kitti"])}
     if notes:
         table.caption = "KITTI metric: " + "; ".join(sorted(notes))
     return table
+
+
+def kitti_applies(kitti: dict) -> bool:
+    """Whether the KITTI odometry metric means anything here: a ground-truth path at least as long as
+    its shortest segment (100 m). On a shorter path its scaled-down segments measure noise."""
+    length = kitti.get("path_length_m")
+    return length is None or length >= KITTI_SHORTEST_SEGMENT_M
+
+
+def kitti_figure(kitti: dict, key: str):
+    """A KITTI figure of an evaluation, or why it does not apply."""
+    if not kitti_applies(kitti):
+        return f"n/a: path {kitti['path_length_m']:.3g} m < {KITTI_SHORTEST_SEGMENT_M:g} m"
+    return kitti[key]
 
 
 def _megabytes(n_bytes) -> str:
@@ -56,6 +74,9 @@ def run_figures_table(report: dict) -> Table:
     table = Table(title="place recognition, sparsity, memory, time", show_header=False)
     table.add_column("figure")
     table.add_column("value", justify="right")
+    loops = report.get("loops")
+    if loops is not None:
+        table.add_row("loop candidates (accepted)", f"{loops['candidates']} ({loops['accepted']})")
     pr = report.get("place_recognition")
     if pr is not None:
         table.add_row("loop queries (key-places)", f"{pr['queries']} ({pr['queries_with_revisit']} revisit a place)")
@@ -98,6 +119,8 @@ def run_summary_table(summary: dict) -> Table:
     table.add_row("frames", str(frames))
     table.add_row("keyframes", _fmt(summary.get("keyframes")))
     table.add_row("key-places", _fmt(summary.get("key_places")))
+    if summary.get("no_key_place_reason"):
+        table.add_row("  why none", Text(summary["no_key_place_reason"], justify="left"))
     if summary.get("kept_percent") is not None:
         table.add_row("kept", f"{summary['kept_percent']:.2f} %")
     loops = summary.get("loops") or {}
@@ -124,6 +147,8 @@ def run_summary_table(summary: dict) -> Table:
         if stats:
             table.add_row(f"  {label}", f"{stats['median_ms']:.2f} ms median, {stats['max_ms']:.1f} max "
                                         f"({stats['calls']} calls)")
+    if summary.get("warm_up_s") is not None:
+        table.add_row("kernel compile (once, not in the stages)", f"{summary['warm_up_s']:.2f} s")
     if summary.get("wall_time_s") is not None:
         table.add_row("wall time", f"{summary['wall_time_s']:.1f} s")
     return table

@@ -5,7 +5,10 @@ The one module of keyplaces.evaluation that touches files; the scoring itself is
 when present, `summary.json` and `config.yaml`; the ground truth from `--gt`, else the folder's
 `groundtruth.{tum,kitti}`, else the sequence the summary names. With `loops.json` and
 `keyplaces.json` it scores place recognition (the loop candidates against revisits found in the
-ground-truth poses), and it copies the run's sparsity, segmentation, memory and stage times.
+ground-truth poses), and it copies the run's sparsity, segmentation, memory and stage times. The
+sequence is opened as the run opened it (`config.yaml`'s dataset section: format, selection,
+calibration file, loader options); a sequence without ground truth gives the run's own figures
+alone, with `ground_truth` None and `ground_truth_note` saying what is missing.
 """
 
 from __future__ import annotations
@@ -53,8 +56,11 @@ def read_yaml_file(path: Path) -> dict:
     return data if isinstance(data, dict) else {}
 
 
-def ground_truth_of_run(summary: dict, config: dict, results_dir: Path) -> tuple[np.ndarray, np.ndarray, str]:
-    """(timestamps (M,), poses (M, 4, 4), description) of the sequence the run names."""
+def ground_truth_of_run(summary: dict, config: dict, results_dir: Path, calibration: str | Path | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """(timestamps (M,), poses (M, 4, 4), description) of the sequence the run names, opened with the
+    run's dataset settings (`calibration`, when given, in place of the recorded calibration file);
+    None when that sequence has no ground-truth poses."""
     from keyplaces.datasets import open_sequence
 
     sequence = summary.get("sequence") or {}
@@ -63,10 +69,13 @@ def ground_truth_of_run(summary: dict, config: dict, results_dir: Path) -> tuple
         raise EvaluationError(f"{results_dir / 'summary.json'}: names no sequence (sequence.source); "
                               "pass the ground truth with --gt FILE")
     dataset = config.get("dataset") or {}
+    options = dict(dataset.get("options") or {})
+    if calibration is not None or dataset.get("calibration"):
+        options["calibration"] = str(calibration if calibration is not None else dataset["calibration"])
     seq = open_sequence(source, sequence.get("format") or dataset.get("format"), int(dataset.get("start") or 0),
-                        int(dataset.get("stride") or 1), dataset.get("limit"))
+                        int(dataset.get("stride") or 1), dataset.get("limit"), **options)
     if seq.gt_poses is None:
-        raise EvaluationError(f"sequence {source} has no ground-truth poses; pass them with --gt FILE")
+        return None
     return np.asarray(seq.timestamps, dtype=np.float64), np.asarray(seq.gt_poses, dtype=np.float64), f"{source}"
 
 
@@ -229,8 +238,12 @@ def run_figures(summary: dict, keyplaces: list[dict] | None) -> dict:
 
 
 def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None = None,
-                            config: EvaluationConfig | None = None, write: bool = True) -> dict:
-    """Score the trajectories of a results folder against ground truth; write `eval.json` when `write`."""
+                            config: EvaluationConfig | None = None, write: bool = True,
+                            calibration: str | Path | None = None) -> dict:
+    """Score the trajectories of a results folder against ground truth; write `eval.json` when `write`.
+
+    calibration: the run's calibration file where it has moved (default: the one config.yaml records),
+    needed to open a sequence without calibration of its own for its ground truth."""
     results_dir = Path(results_dir)
     config = config or EvaluationConfig()
     if not results_dir.is_dir():
@@ -246,8 +259,12 @@ def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None 
     elif (in_folder := ground_truth_in_folder(results_dir)) is not None:
         gt_times, gt_poses, gt_file = in_folder
         gt_source = str(gt_file)
+    elif (of_run := ground_truth_of_run(summary, run_config, results_dir, calibration)) is not None:
+        gt_times, gt_poses, gt_source = of_run
     else:
-        gt_times, gt_poses, gt_source = ground_truth_of_run(summary, run_config, results_dir)
+        source = (summary.get("sequence") or {}).get("source")
+        return _without_ground_truth(results_dir, summary, config, write,
+                                     f"the sequence {source} has no ground-truth poses; pass them with --gt FILE")
     sensor = (summary.get("sequence") or {}).get("sensor")
     alignment = resolve_alignment(config.alignment, sensor)
     out = {"results": str(results_dir), "ground_truth": gt_source, "sensor": sensor,
@@ -270,6 +287,22 @@ def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None 
         if gt_path is None and (results_dir / "groundtruth.kitti").exists():
             loops_gt_times, loops_gt_poses = None, read_kitti_poses(results_dir / "groundtruth.kitti")
         out["place_recognition"] = evaluate_loops(candidates, keyplaces, loops_gt_poses, loops_gt_times, config)
+    out.update(run_figures(summary, keyplaces))
+    if write:
+        write_json(results_dir / "eval.json", out)
+    return out
+
+
+def _without_ground_truth(results_dir: Path, summary: dict, config: EvaluationConfig, write: bool, note: str) -> dict:
+    """The evaluation of a run whose sequence has no ground truth: its own figures and the note."""
+    if not (results_dir / "trajectory.tum").exists() and not (results_dir / "trajectory.kitti").exists():
+        raise EvaluationError(f"{results_dir}: no trajectory.tum or trajectory.kitti to evaluate")
+    out = {"results": str(results_dir), "ground_truth": None, "ground_truth_note": note,
+           "sensor": (summary.get("sequence") or {}).get("sensor"), "alignment_setting": config.alignment,
+           "settings": config.model_dump(), "trajectories": {}}
+    candidates, keyplaces = read_loop_candidates(results_dir), read_keyplaces(results_dir)
+    if candidates is not None:
+        out["loops"] = {"candidates": len(candidates), "accepted": sum(bool(c.get("accepted")) for c in candidates)}
     out.update(run_figures(summary, keyplaces))
     if write:
         write_json(results_dir / "eval.json", out)
