@@ -278,8 +278,7 @@ class Pipeline:
         if records:
             frames = [r.keyplace.representative_id for r in records]
             images = [self.sequence[f].left for f in frames]
-            captions = [f"#{r.keyplace.id} place {g} frame {f}"
-                        for r, g, f in zip(records, self.system.place_groups(), frames)]
+            captions = keyplace_captions(records, self.system.place_groups())
             write_png(self.write_dir / "keyplaces.png", contact_sheet(images, captions))
         if self.system.snapshots_:
             full_windows = sum(w["documents"] >= self.config.topics.window for w in self.system.place_windows_)
@@ -287,6 +286,12 @@ class Pipeline:
                          total_windows=full_windows)
         if self.sequence.gt_place_labels is not None:
             place_contact_sheet(self.sequence, self.write_dir / "places_gt.png")
+
+
+def keyplace_captions(records, groups) -> list[str]:
+    """The contact sheet's caption of each key-place: its id, place group (the same group on a
+    later lap is the same place) and representative frame."""
+    return [f"#{r.keyplace.id} place {int(g)} frame {r.keyplace.representative_id}" for r, g in zip(records, groups)]
 
 
 def warm_up_kernels(config: KeyplacesConfig) -> None:

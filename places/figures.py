@@ -17,6 +17,7 @@ from keyplaces.places.discovery import WindowSnapshot
 from keyplaces.results import atomic_write_bytes
 
 NOISE_COLOUR = (0.8, 0.8, 0.8, 1.0)
+REGION_STYLE = dict(facecolor="none", edgecolor="black", hatch="///", linewidth=1.2)
 
 
 def evenly_chosen(snapshots: list[WindowSnapshot], at_most: int) -> list[WindowSnapshot]:
@@ -31,7 +32,7 @@ def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str |
                  total_windows: int | None = None, columns: int = 4, at_most: int = 12) -> Path:
     """PNG at `path` (written atomically): per window, p(z|d) of each frame as stacked areas (one
     colour per topic, top) and the contiguous classes as coloured bars (bottom, grey = noise), the
-    selection region shaded orange and the key-places the window selected marked, with a legend.
+    selection region hatched and the key-places the window selected marked, with a legend.
     At most `at_most` windows, evenly chosen, `columns` to a row; `total_windows` (the run's count)
     is named in the title when it is more than the windows drawn. Returns the path."""
     shown = evenly_chosen(snapshots, at_most)
@@ -39,13 +40,14 @@ def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str |
     cols = min(columns, n)
     rows = -(-n // cols)
     fig = plt.figure(figsize=(4.2 * cols, 2.9 * rows + 0.9))
-    grid = fig.add_gridspec(2 * rows, cols, height_ratios=[3, 1] * rows)
+    grid = fig.add_gridspec(rows, cols, hspace=0.45)
     topic_colours = plt.get_cmap("tab20b")
-    class_colours = plt.get_cmap("tab10")
+    class_colours = plt.get_cmap("Dark2")
     n_topics = 0
     for i, snap in enumerate(shown):
         row, column = divmod(i, cols)
-        top, bottom = fig.add_subplot(grid[2 * row, column]), fig.add_subplot(grid[2 * row + 1, column])
+        pair = grid[row, column].subgridspec(2, 1, height_ratios=[3, 1], hspace=0.08)
+        top, bottom = fig.add_subplot(pair[0]), fig.add_subplot(pair[1])
         frames = snap.doc_ids
         n_topics = max(n_topics, snap.p_z_d.shape[1])
         top.stackplot(frames, snap.p_z_d.T, colors=[topic_colours(k % 20) for k in range(snap.p_z_d.shape[1])],
@@ -54,24 +56,23 @@ def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str |
         top.set_xticklabels([])
         top.set_title(f"window {snap.window_index}: frames {frames[0]}-{frames[-1]}", fontsize=9)
         top.set_ylabel("p(z|d)" if column == 0 else "")
-        colours = [class_colours(c % 10) if c >= 0 else NOISE_COLOUR for c in snap.classes]
+        colours = [class_colours(c % 8) if c >= 0 else NOISE_COLOUR for c in snap.classes]
         bottom.bar(frames, np.ones(frames.size), width=1.0, color=colours, linewidth=0)
         bottom.set_yticks([])
         bottom.set_xlabel("frame", fontsize=8)
         start, stop = snap.region
         if stop > start:
             for ax in (top, bottom):
-                ax.axvspan(frames[start] - 0.5, frames[stop - 1] + 0.5, facecolor="orange", alpha=0.35,
-                           edgecolor="darkorange", linewidth=1.5)
+                ax.axvspan(frames[start] - 0.5, frames[stop - 1] + 0.5, **REGION_STYLE)
         for frame in snap.selected_ids:
-            bottom.axvline(frame, color="black", linewidth=1.5)
+            bottom.axvline(frame, color="red", linewidth=2.0)
         for ax in (top, bottom):
             ax.set_xlim(frames[0] - 0.5, frames[-1] + 0.5)
     legend = [Patch(color=topic_colours(0), label=f"p(z|d): one colour per topic ({n_topics} topics)"),
               Patch(color=class_colours(0), label="a class (one colour each)"),
               Patch(color=NOISE_COLOUR, label="noise"),
-              Patch(facecolor="orange", alpha=0.35, edgecolor="darkorange", label="selection region"),
-              Line2D([], [], color="black", linewidth=1.5, label="selected key-place")]
+              Patch(**REGION_STYLE, label="selection region"),
+              Line2D([], [], color="red", linewidth=2.0, label="selected key-place")]
     fig.legend(handles=legend, loc="lower center", ncol=len(legend), fontsize=8, frameon=False)
     total = max(total_windows or 0, len(snapshots))
     heading = [title] if title else []
@@ -79,7 +80,7 @@ def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str |
         heading.append(f"{len(shown)} of {total} windows, evenly spaced")
     if heading:
         fig.suptitle(" - ".join(heading), fontsize=10)
-    fig.tight_layout(rect=(0, 0.9 / (2.9 * rows + 0.9), 1, 1))
+    fig.subplots_adjust(left=0.05, right=0.99, top=1 - 0.75 / (2.9 * rows + 0.9), bottom=0.9 / (2.9 * rows + 0.9) + 0.03)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)

@@ -246,3 +246,37 @@ def test_the_kernels_compile_before_the_timed_stages(tmp_path):
     summary = seen["summary"]
     assert [u["kind"] for u in summary["topic_updates"]][:2] == ["initial", "fold_in"]
     assert summary["warm_up_s"] > 0
+
+
+def test_the_system_keeps_windows_evenly_spaced_over_the_whole_run():
+    from types import SimpleNamespace
+
+    from keyplaces.places.discovery import WindowSnapshot
+    from keyplaces.places.figures import evenly_chosen
+    from keyplaces.system import MappingSystem
+
+    current = {"window": 0}
+    discovery = SimpleNamespace(window_snapshot=lambda: WindowSnapshot(current["window"], np.arange(3),
+                                                                       np.ones((3, 2)) / 2, np.zeros(3, int),
+                                                                       (0, 1), []))
+    system = SimpleNamespace(snapshots_=[], snapshot_windows=12, discovery=discovery)
+    for window in range(40):
+        current["window"] = window
+        MappingSystem._keep_snapshot(system)
+    kept = [s.window_index for s in system.snapshots_]
+    spacing = np.diff(kept)
+    assert kept[0] == 0 and len(kept) <= 12 and (spacing == spacing[0]).all()
+    assert kept[-1] >= 40 - spacing[0]  # the last stretch of the run is shown too, not only its start
+
+    picked = [s.window_index for s in evenly_chosen(system.snapshots_ * 2, 5)]
+    assert len(picked) == 5 and picked[0] == 0 and picked[-1] == kept[-1]
+
+
+def test_keyplace_captions_carry_the_place_group():
+    from types import SimpleNamespace
+
+    from keyplaces.pipeline import keyplace_captions
+
+    records = [SimpleNamespace(keyplace=SimpleNamespace(id=i, representative_id=f)) for i, f in enumerate((12, 80, 612))]
+    assert keyplace_captions(records, np.array([0, 1, 0])) == ["#0 place 0 frame 12", "#1 place 1 frame 80",
+                                                                "#2 place 0 frame 612"]
