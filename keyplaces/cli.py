@@ -391,6 +391,11 @@ def bench(
 
         base = yaml.safe_load(config.read_text()) or {}
     out = out if out is not None else timestamped_results_dir(Path("results") / "bench")
+    if out.is_dir() and any(out.iterdir()):
+        from keyplaces.errors import ConfigError
+
+        raise ConfigError(f"--out {out}: holds an earlier bench (its runs would be refused one by one); "
+                          "give another --out")
 
     def done(job: dict) -> None:
         if not quiet_mode["on"]:

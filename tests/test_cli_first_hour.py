@@ -172,6 +172,11 @@ def test_bench_variants_and_the_old_spelling(tmp_path):
     for spelling in ("--variants", "--configs"):
         result = CliRunner().invoke(app, ["bench", spelling, "ours,nope", "--out", str(tmp_path / "b")])
         assert result.exit_code == 2 and "--variants nope: expected some of ours" in result.output, result.output
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "bench.json").write_text("{}")
+    result = CliRunner().invoke(app, ["bench", "--variants", "ours", "--out", str(used)])
+    assert result.exit_code == 2 and "holds an earlier bench" in result.output, result.output
 
 
 def test_kitti_metric_does_not_apply_to_a_path_shorter_than_its_shortest_segment():
