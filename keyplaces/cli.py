@@ -51,6 +51,9 @@ def _more_verbose(value: int) -> int:
 
 VerboseOpt = Annotated[int, typer.Option("--verbose", "-v", count=True, callback=_more_verbose,
                                          help="more log output (-vv: debug), here or before the command")]
+RunCalibOpt = Annotated[Optional[Path], typer.Option(
+    "--calib", help="the run's calibration YAML, where it has moved since the run (default: the one config.yaml "
+    "records)")]
 LoaderOpt = Annotated[Optional[list[str]], typer.Option(
     "--option", "-O", help="loader option KEY=VALUE, repeatable (e.g. -O left_topic=/cam0/image_raw)")]
 
@@ -296,9 +299,7 @@ def eval_results(
     gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (KITTI, TUM or EuRoC); "
                                                "default: the run's sequence")] = None,
     align: Annotated[str, typer.Option(help="auto (sim3 for mono, else se3), se3, sim3, origin or none")] = "auto",
-    calib: Annotated[Optional[Path], typer.Option(
-        "--calib", help="the run's calibration YAML, where it has moved since the run (default: the one "
-        "config.yaml records)")] = None,
+    calib: RunCalibOpt = None,
     verbose: VerboseOpt = 0,
 ) -> None:
     """Score a results folder against ground truth (ATE, RPE, KITTI metric) and write eval.json.
@@ -327,9 +328,7 @@ def report(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="HTML file (default RESULTS/report.html)")] = None,
     gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (default: the folder's "
                                                "groundtruth.*, else the run's sequence)")] = None,
-    calib: Annotated[Optional[Path], typer.Option(
-        "--calib", help="the run's calibration YAML, where it has moved since the run (default: the one "
-        "config.yaml records)")] = None,
+    calib: RunCalibOpt = None,
     verbose: VerboseOpt = 0,
 ) -> None:
     """Write one self-contained HTML page: trajectory, place recognition, topics, key-places, times, Tables I-II."""

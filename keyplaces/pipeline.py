@@ -29,15 +29,15 @@ from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
 from keyplaces.liveview import LiveView
+from keyplaces.places import make_place_discovery
 from keyplaces.places.figures import plot_windows
 from keyplaces.pointcloud import write_point_cloud
 from keyplaces.results import (CHECKPOINT_NAME, abandon_staging, atomic_write_text, prepare_results_folder,
                                replace_run_files, write_json, write_trajectories)
 from keyplaces.sequence import Sequence
-from keyplaces.places import make_place_discovery
 from keyplaces.system import MappingSystem, build_mapping_system
-from keyplaces.topics import make_topic_model
 from keyplaces.timing import StageTimer
+from keyplaces.topics import make_topic_model
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ class Pipeline:
             if self.system.last_frame >= len(seq):
                 raise ConfigError(f"--resume {self.resume}: the map holds frames up to {self.system.last_frame}, "
                                   f"but the frames selected end at {len(seq) - 1}; select at least "
-                                  f"{self.system.last_frame + 2} frames (--limit) to continue it")
+                                  f"{self.system.last_frame + 1} frames (--limit) to continue it")
         else:
             self.system = build_mapping_system(self.config, seq.calibration)
         first = self.system.last_frame + 1

@@ -106,7 +106,7 @@ def test_resume_continues_its_own_folder_with_the_selection_given_now(kitti_clip
     checkpoint = out / "map.kpmap"
 
     code, text = cli("run", kitti_clip, "--out", out, "--resume", checkpoint, "--limit", 5, "--no-progress")
-    assert code == 2 and "holds frames up to 19" in text and "select at least 21 frames" in text, text
+    assert code == 2 and "holds frames up to 19" in text and "select at least 20 frames" in text, text
     code, text = cli("run", kitti_clip, "--out", out, "--resume", checkpoint, "--start", 3, "--no-progress")
     assert code == 2 and "--start 3 selects other frames than the map's --start 0" in text, text
     assert json.loads((out / "summary.json").read_text())["frames"] == 20
