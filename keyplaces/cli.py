@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -13,7 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 import keyplaces
-from keyplaces.errors import KeyplacesError
+from keyplaces.errors import KeyplacesError, os_error_message
 from keyplaces.logs import setup_logging
 
 app = typer.Typer(
@@ -56,15 +57,22 @@ def _loader_options(calib: Path | None, pairs: list[str] | None) -> dict:
 
 
 def user_errors(fn):
-    """Turn a KeyplacesError into one line on stderr and exit status 2."""
+    """Turn a KeyplacesError, or an operating-system error about a named file (unreadable, not
+    writable, a file where a folder should be, a full disk), into one line on stderr and exit
+    status 2. Anything else is a bug and raises."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except KeyplacesError as exc:
-            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+            message = str(exc)
+        except OSError as exc:
+            message = os_error_message(exc)
+            if message is None:
+                raise
+        err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
 
     return wrapper
 
@@ -265,12 +273,15 @@ def eval_results(
     from keyplaces.evaluation.config import EvaluationConfig
     from keyplaces.evaluation.report import evaluation_table, run_figures_table
     from keyplaces.evaluation.results_folder import evaluate_results_folder
+    from keyplaces.results import write_json
 
     if align not in ("auto", "se3", "sim3", "origin", "none"):
         raise typer.BadParameter(f"--align {align!r}: expected auto, se3, sim3, origin or none")
-    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align))
+    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align), write=False)
     console.print(evaluation_table(report))
     console.print(run_figures_table(report))
+    # written after printing: a folder that cannot be written to keeps the figures on the screen
+    write_json(results / "eval.json", report)
     console.print(f"written {results / 'eval.json'}")
 
 
@@ -374,7 +385,13 @@ def config_command(
         raise typer.BadParameter("give --dump (the defaults) or --config FILE (a file resolved over them)")
 
 
+def _exit_on_sigterm(signum, frame) -> None:
+    # SystemExit unwinds the stack, so temporary files and folders are removed on the way out.
+    raise SystemExit(128 + signum)
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     sys.exit(app())
 
 

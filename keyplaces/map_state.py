@@ -6,12 +6,18 @@ persistence module: slam/, topics/, places/, loopclosure/; the vocabulary keeps 
 stored whole as the bytes of its `.npz`). Continuing a loaded system gives what the system that
 never stopped would have given (tests/test_map_state.py checks key-places, loops and poses).
 The stage timer is not state.
+
+A map the pipeline saves also records the data it came from (`data_source`: format, path, frames,
+selection, a fingerprint of the frames processed); `check_resume_data` refuses to continue it on
+other data or another calibration. Maps saved before that record still load, checked on their
+calibration only, with a warning: refusing them would throw away a user's own checkpoints.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tempfile
+import hashlib
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -31,23 +37,17 @@ from keyplaces.slam.types import STATUSES
 from keyplaces.state import StateArrays, prefixed, read_state, write_state
 from keyplaces.topics.persistence import restore_topic_model, topic_model_state_arrays
 from keyplaces.types import Calibration
-from keyplaces.vocab.persistence import load_vocabulary, save_vocabulary
+from keyplaces.vocab.persistence import load_vocabulary, vocabulary_npz_bytes
+
+log = logging.getLogger(__name__)
 
 
 def _vocabulary_bytes(vocabulary) -> np.ndarray:
-    with tempfile.TemporaryDirectory() as folder:
-        path = save_vocabulary(vocabulary, Path(folder) / "vocabulary.npz")
-        return np.frombuffer(path.read_bytes(), dtype=np.uint8)
+    return np.frombuffer(vocabulary_npz_bytes(vocabulary), dtype=np.uint8)
 
 
 def _vocabulary_from_bytes(data: np.ndarray, where: Path):
-    with tempfile.TemporaryDirectory() as folder:
-        path = Path(folder) / "vocabulary.npz"
-        path.write_bytes(data.tobytes())
-        try:
-            return load_vocabulary(path)
-        except StateFileError as exc:
-            raise StateFileError(f"{where}: its vocabulary: {exc}") from None
+    return load_vocabulary(data.tobytes(), where=f"{where} (its embedded vocabulary)")
 
 
 def _keyframe_table(system) -> dict[int, KeyframeData]:
@@ -58,8 +58,8 @@ def _keyframe_table(system) -> dict[int, KeyframeData]:
     return table
 
 
-def mapping_system_state(system) -> tuple[dict, dict[str, np.ndarray]]:
-    """(header, arrays) of a whole MappingSystem."""
+def mapping_system_state(system, source: dict | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+    """(header, arrays) of a whole MappingSystem; `source`: the data it was built from (`data_source`)."""
     if system.config is None:
         raise ValueError("this MappingSystem was not built by build_mapping_system(config, ...): no config to save")
     baselines = [f"{name} {value!r}" for name, value, paper in (
@@ -127,19 +127,109 @@ def mapping_system_state(system) -> tuple[dict, dict[str, np.ndarray]]:
         "frames_processed": len(state.frame_keyframe),
         "stages": stages,
     }
+    if source is not None:
+        header["source"] = source
     return header, arrays
 
 
-def save_mapping_system(system, path: str | Path) -> Path:
-    """Write the whole system to `path` (one .npz, atomically: an interrupted save keeps the old file)."""
-    header, arrays = mapping_system_state(system)
+def save_mapping_system(system, path: str | Path, source: dict | None = None) -> Path:
+    """Write the whole system to `path` (one .npz, atomically: an interrupted save keeps the old file);
+    `source`, the data the system was built from (`data_source`), lets a resume check it is given the same."""
+    header, arrays = mapping_system_state(system, source)
     return write_state(path, header, arrays)
 
 
 def read_map_header(path: str | Path) -> dict:
-    """The header of a map file (config, calibration, last frame), checked like a full load."""
-    header, _ = read_state(path)
+    """The header of a map file (config, calibration, last frame, data source); every array's
+    declared size is checked, none is read."""
+    header, _ = read_state(path, header_only=True)
     return header
+
+
+# ---- where a map came from ---------------------------------------------------------------------------
+
+def _digest(*parts: bytes) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part)
+    return h.hexdigest()
+
+
+def image_digest(frame) -> str:
+    """sha256 of a frame's left image (its shape and pixels)."""
+    image = np.ascontiguousarray(frame.left)
+    return _digest(str(image.shape).encode(), image.tobytes())
+
+
+def timestamps_digest(timestamps: np.ndarray) -> str:
+    return _digest(np.ascontiguousarray(timestamps, dtype="<f8").tobytes())
+
+
+def data_source(sequence, data_path, selection: dict, last_frame: int, first_image: str, last_image: str) -> dict:
+    """What a map records of the data it was built from: format, path, frame count, the frame selection
+    (start, stride, limit) and a fingerprint of frames 0..last_frame: their timestamps and the images
+    of the first and last (`image_digest`). The calibration is in the header already."""
+    return {"format": sequence.format_name, "path": sequence.source or str(data_path), "name": sequence.name,
+            "frames": len(sequence), "selection": dict(selection), "last_frame": int(last_frame),
+            "timestamps_sha256": timestamps_digest(sequence.timestamps[:last_frame + 1]),
+            "first_image_sha256": first_image, "last_image_sha256": last_image}
+
+
+def _number(value) -> str:
+    return f"{value:.10g}" if isinstance(value, float) else str(value)
+
+
+def calibration_differences(saved: dict, calibration: Calibration) -> list[str]:
+    """'fx 600 differs from the map's 707.0912' for every field of `calibration` unlike the saved one."""
+    current = dataclasses.asdict(calibration)
+    out = []
+    for name, value in current.items():
+        before = saved.get(name)
+        if name == "distortion":
+            value, before = list(value), list(before or [])
+            same = len(value) == len(before) and np.allclose(value, before, rtol=1e-9, atol=1e-12)
+        elif value is None or before is None:
+            same = value is None and before is None
+        else:
+            same = bool(np.isclose(float(value), float(before), rtol=1e-9, atol=0.0))
+        if not same:
+            shown = "none" if value is None else _number(value)
+            out.append(f"{name} {shown} differs from the map's {'none' if before is None else _number(before)}")
+    return out
+
+
+def check_resume_data(header: dict, sequence, map_path: Path) -> None:
+    """Raise StateFileError, naming what differs, when `sequence` is not the data the map's frames came
+    from: another calibration, other timestamps or images for frames 0..last_frame, or too few frames.
+    A map saved before maps recorded their data is checked on its calibration only (with a warning)."""
+    differences = calibration_differences(header.get("calibration") or {}, sequence.calibration)
+    if differences:
+        raise StateFileError(f"--resume {map_path}: the sequence's calibration {'; '.join(differences)}; "
+                             "a map continues only on the data it was built from")
+    last = int(header.get("last_frame", -1))
+    if len(sequence) <= last:
+        raise StateFileError(f"--resume {map_path}: the map holds frames 0-{last} but the sequence selected "
+                             f"has {len(sequence)} frames; it must hold more than the map's")
+    source = header.get("source")
+    if source is None:
+        log.warning("%s was saved before keyplaces recorded the data a map came from: only its calibration "
+                    "was checked; make sure this is the sequence it was built from", map_path)
+        return
+    if last < 0:
+        return
+    where = f"--resume {map_path}: the map was built from {source.get('path')!r} ({source.get('format')})"
+    if source.get("format") != sequence.format_name:
+        raise StateFileError(f"{where}; this sequence is {sequence.format_name}")
+    if timestamps_digest(sequence.timestamps[:last + 1]) != source.get("timestamps_sha256"):
+        raise StateFileError(f"{where}; the timestamps of frames 0-{last} here are not the map's (another "
+                             "sequence, or another --start/--stride)")
+    for frame_index, key in ((0, "first_image_sha256"), (last, "last_image_sha256")):
+        if image_digest(sequence[frame_index]) != source.get(key):
+            raise StateFileError(f"{where}; the image of frame {frame_index} here is not the map's (frames "
+                                 "reordered or replaced, or another sequence)")
+    here = sequence.source
+    if here and source.get("path") and here != source["path"]:
+        log.info("%s: the data moved from %s to %s (same timestamps and images)", map_path, source["path"], here)
 
 
 def load_mapping_system(path: str | Path):

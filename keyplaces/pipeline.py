@@ -28,6 +28,8 @@ from keyplaces.evaluation import (
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
+from keyplaces.map_state import (check_resume_data, data_source, image_digest, read_map_header,
+                                 save_mapping_system)
 from keyplaces.liveview import LiveView
 from keyplaces.places.figures import plot_windows
 from keyplaces.pointcloud import write_point_cloud
@@ -35,6 +37,7 @@ from keyplaces.results import atomic_write_text, write_json, write_trajectories
 from keyplaces.sequence import Sequence
 from keyplaces.system import MappingSystem, build_mapping_system
 from keyplaces.timing import StageTimer
+from keyplaces.types import Frame
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +72,7 @@ class Pipeline:
         self.sequence: Sequence | None = None
         self.system: MappingSystem | None = None
         self.summary: dict = {}
+        self._first_image: str | None = None  # digest of frame 0's image, for the checkpoints' data source
 
     def run(self) -> RunResult:
         t0 = time.perf_counter()
@@ -92,6 +96,7 @@ class Pipeline:
     def process_frames(self) -> None:
         seq = self.sequence
         if self.resume is not None:
+            check_resume_data(read_map_header(self.resume), seq, self.resume)
             self.system = MappingSystem.load(self.resume)
             if self.system._finished:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
@@ -99,22 +104,30 @@ class Pipeline:
         else:
             self.system = build_mapping_system(self.config, seq.calibration)
         first = self.system.last_frame + 1
+        frame = None
         for frame in self._frames(seq, first):
             odometry = self.system.process(frame)
             self.live_view.after_frame(frame, odometry, self.system)
             if self.checkpoint_every and (frame.index + 1) % self.checkpoint_every == 0:
-                self._checkpoint()
+                self._checkpoint(frame)
         if self.checkpoint_every:
-            self._checkpoint()
+            self._checkpoint(frame if frame is not None else seq[self.system.last_frame])
         self.system.finish()
         self.live_view.log_new_results(self.system)
         self.live_view.close()
         for name, stats in self.system.timer.samples_s.items():
             self.timer.samples_s[name].extend(stats)
 
-    def _checkpoint(self) -> None:
+    def _checkpoint(self, last: Frame) -> None:
+        """Save the map after frame `last` (the last one processed), with the data it came from."""
         with self.timer.stage("checkpoint"):
-            self.system.save(self.out_dir / CHECKPOINT_NAME)
+            if self._first_image is None:
+                self._first_image = image_digest(last if last.index == 0 else self.sequence[0])
+            ds = self.config.dataset
+            selection = {"start": ds.start, "stride": ds.stride, "limit": ds.limit}
+            source = data_source(self.sequence, self.data, selection, last.index, self._first_image,
+                                 image_digest(last))
+            save_mapping_system(self.system, self.out_dir / CHECKPOINT_NAME, source)
 
     def _frames(self, seq: Sequence, first: int = 0):
         """Frames first.. of `seq`, read under the timer's 'read' stage, with a progress bar when asked."""
@@ -169,7 +182,7 @@ class Pipeline:
             "keyplaces_version": keyplaces.__version__,
             "python": platform.python_version(),
             "sequence": {"name": seq.name, "format": seq.format_name, "source": seq.source,
-                         "frames": n, **seq.calibration.summary()},
+                         "frames": n, **system.calibration.summary()},
             "frames": n,
             **system.figures(),
             "kept_percent": 100.0 * len(keyplace_rows) / n,

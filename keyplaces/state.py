@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -44,35 +46,102 @@ def write_state(path: str | Path, header: dict, arrays: dict[str, np.ndarray]) -
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def read_npz_with_header(path: Path, what: str, expected_format: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """(the parsed JSON `header` entry, the other arrays) of an `.npz` read with allow_pickle=False;
-    StateFileError naming `path` and `what` ("keyplaces map", ...) when the file is missing,
-    unreadable, has no valid header, or the header's "format" is not `expected_format`. The caller
-    checks the format version."""
+# keyplaces writes its arrays uncompressed (np.savez), so its own files inflate by a factor of 1 when read;
+# a file declaring far more than this times its size is a compressed bomb, refused before anything is inflated.
+MAX_INFLATION = 8
+_MAX_NPY_HEADER_BYTES = 10_000
+
+
+def read_npz_with_header(source: Path | bytes, what: str, expected_format: str, where: str | Path | None = None,
+                         header_only: bool = False) -> tuple[dict, dict[str, np.ndarray]]:
+    """(the parsed JSON `header` entry, the other arrays) of an `.npz` file (a path, or its bytes),
+    every array read once, without pickle; with `header_only` the other arrays are checked but not read.
+
+    Before anything is inflated, the sizes the archive declares (each member's zip and `.npy`
+    headers) are checked: they must agree with each other and add up to at most `MAX_INFLATION`
+    times the file's own size. StateFileError naming `where` (default: the path) and `what`
+    ("keyplaces map", ...) when the file is missing, foreign, truncated, holds pickled objects, has no
+    valid header, or its "format" is not `expected_format`. The caller checks the format version.
+    Other operating-system errors (a file that may not be read) are left to the caller.
+    """
+    where = Path(where if where is not None else source)
     try:
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
+        archive = zipfile.ZipFile(io.BytesIO(source) if isinstance(source, bytes) else source)
     except FileNotFoundError:
-        raise StateFileError(f"{path}: no such {what} file") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
-        raise StateFileError(f"{path}: not a readable {what} file, truncated or foreign "
-                             f"({exc.__class__.__name__}: {exc})") from None
-    if "header" not in arrays:
-        raise StateFileError(f"{path}: not a {what} file (no header entry)")
+        raise StateFileError(f"{where}: no such {what} file") from None
+    except (zipfile.BadZipFile, EOFError) as exc:
+        raise StateFileError(f"{where}: not a readable {what} file, truncated or foreign ({exc})") from None
+    with archive:
+        stored = len(source) if isinstance(source, bytes) else Path(source).stat().st_size
+        members = _checked_members(archive, where, what, stored)
+        if "header" not in members:
+            raise StateFileError(f"{where}: not a {what} file (no header entry)")
+        wanted = ["header"] if header_only else list(members)
+        arrays = {name: _read_member(archive, members[name], where, what) for name in wanted}
     try:
         header = json.loads(arrays.pop("header").tobytes().decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
-        raise StateFileError(f"{path}: the {what} header is not valid JSON ({exc})") from None
+        raise StateFileError(f"{where}: the {what} header is not valid JSON ({exc})") from None
     if not isinstance(header, dict) or header.get("format") != expected_format:
         found = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise StateFileError(f"{path}: format {found!r} is not {expected_format!r} (not a {what} file)")
+        raise StateFileError(f"{where}: format {found!r} is not {expected_format!r} (not a {what} file)")
     return header, arrays
 
 
-def read_state(path: str | Path) -> tuple[dict, StateArrays]:
-    """(header, arrays) of a state file written by `write_state`; StateFileError when it is not one."""
+def _mib(n_bytes: int) -> str:
+    return f"{n_bytes / 2**20:.1f} MiB"
+
+
+def _checked_members(archive: zipfile.ZipFile, where: Path, what: str, stored_bytes: int) -> dict[str, zipfile.ZipInfo]:
+    """The archive's `.npy` members by array name, after checking every declared size (nothing inflated)."""
+    infos = archive.infolist()
+    declared = sum(info.file_size for info in infos)
+    budget = MAX_INFLATION * max(stored_bytes, 1)
+    if declared > budget:
+        raise StateFileError(f"{where}: its arrays would take {_mib(declared)} once read from a file of "
+                             f"{_mib(stored_bytes)} (more than {MAX_INFLATION}x; a {what} file keyplaces writes "
+                             "is not compressed): refused before reading, not a file to trust")
+    members = {}
+    for info in infos:
+        if not info.filename.endswith(".npy") or info.flag_bits & 0x1:
+            kind = "an encrypted member" if info.flag_bits & 0x1 else "a member that is not a .npy array"
+            raise StateFileError(f"{where}: holds {kind} ({info.filename!r}); not a {what} file")
+        try:
+            with archive.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(fh, max_header_size=_MAX_NPY_HEADER_BYTES)
+                header_bytes = fh.tell()
+        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError) as exc:
+            raise StateFileError(f"{where}: array {info.filename[:-4]!r} has no readable .npy header, truncated "
+                                 f"or foreign ({exc})") from None
+        if dtype.hasobject:
+            raise StateFileError(f"{where}: array {info.filename[:-4]!r} holds Python objects (pickle); a {what} "
+                                 "file never does, and such a file could run code: refused")
+        data_bytes = math.prod(shape) * dtype.itemsize
+        if header_bytes + data_bytes != info.file_size:
+            raise StateFileError(f"{where}: array {info.filename[:-4]!r} declares shape {shape} of {dtype} "
+                                 f"({_mib(data_bytes)}) but its member holds {_mib(info.file_size - header_bytes)}; "
+                                 "truncated or forged")
+        members[info.filename[:-4]] = info
+    return members
+
+
+def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo, where: Path, what: str) -> np.ndarray:
+    try:
+        with archive.open(info) as fh:
+            return np.lib.format.read_array(fh, allow_pickle=False, max_header_size=_MAX_NPY_HEADER_BYTES)
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError) as exc:
+        raise StateFileError(f"{where}: array {info.filename[:-4]!r} cannot be read, truncated or corrupt "
+                             f"({exc})") from None
+
+
+def read_state(path: str | Path, header_only: bool = False) -> tuple[dict, StateArrays]:
+    """(header, arrays) of a state file written by `write_state`; StateFileError when it is not one.
+    With `header_only` the arrays are checked but not read (an empty StateArrays)."""
     path = Path(path)
-    header, arrays = read_npz_with_header(path, "keyplaces map", FORMAT_NAME)
+    header, arrays = read_npz_with_header(path, "keyplaces map", FORMAT_NAME, header_only=header_only)
     version = header.get("format_version")
     if not isinstance(version, int) or isinstance(version, bool):
         raise StateFileError(f"{path}: format version {version!r} is not an integer")

@@ -16,14 +16,22 @@ from scipy.spatial.transform import Rotation
 from keyplaces.errors import DatasetError
 
 
-def _rows(path: Path, min_cols: int, comment: str = "#", delimiter: str | None = None) -> list[list[float]]:
-    path = Path(path)
+def _text(path: Path) -> str:
+    """The file's text; DatasetError when it is missing or not text (other OS errors are the CLI's to report)."""
     try:
-        text = path.read_text()
+        return path.read_text()
     except FileNotFoundError:
         raise DatasetError(f"{path}: trajectory file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read trajectory file ({exc})") from None
+    except IsADirectoryError:
+        raise DatasetError(f"{path}: is a folder; expected a trajectory file (KITTI, TUM or EuRoC CSV)") from None
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a trajectory "
+                           "file (KITTI, TUM or EuRoC CSV)") from None
+
+
+def _rows(path: Path, min_cols: int, comment: str = "#", delimiter: str | None = None) -> list[list[float]]:
+    path = Path(path)
+    text = _text(path)
     rows = []
     for lineno, line in enumerate(text.splitlines(), 1):
         line = line.strip()
@@ -37,7 +45,8 @@ def _rows(path: Path, min_cols: int, comment: str = "#", delimiter: str | None =
         if len(values) < min_cols:
             raise DatasetError(f"{path}:{lineno}: expected at least {min_cols} numbers, got {len(values)}")
         if not np.all(np.isfinite(values)):
-            raise DatasetError(f"{path}:{lineno}: contains a value that is not finite")
+            bad = ", ".join(f"{i + 1} ({parts[i]})" for i in np.flatnonzero(~np.isfinite(values)))
+            raise DatasetError(f"{path}:{lineno}: number {bad} is not finite")
         rows.append(values)
     return rows
 
@@ -114,10 +123,7 @@ def read_trajectory(path: str | Path, timestamps: np.ndarray | None = None) -> t
     `#timestamp` with 8+ comma separated columns and nanosecond times: EuRoC.
     """
     path = Path(path)
-    try:
-        first = next((ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), "")
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: trajectory file not found") from None
+    first = next((ln for ln in _text(path).splitlines() if ln.strip() and not ln.startswith("#")), "")
     ncols = len(first.replace(",", " ").split())
     if ncols == 12:
         return timestamps, read_kitti_poses(path)

@@ -8,6 +8,7 @@ naming the file.
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -29,11 +30,18 @@ def save_vocabulary(vocabulary, path: str | Path) -> Path:
 
     Gathered tracks are stored as they were given (uint8 ORB bytes, float32 SIFT vectors).
     """
-    from keyplaces.vocab.online import PENDING_DTYPE
-
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(vocabulary_npz_bytes(vocabulary))
+    return path
+
+
+def vocabulary_npz_bytes(vocabulary) -> bytes:
+    """The bytes of the `.npz` file `save_vocabulary` writes (a map file embeds them)."""
+    from keyplaces.vocab.online import PENDING_DTYPE
+
     v = vocabulary
     criterion = v.criterion_
     header = {
@@ -68,14 +76,13 @@ def save_vocabulary(vocabulary, path: str | Path) -> Path:
     if v.projection_ is not None:
         arrays["projection_mean"] = v.projection_.mean
         arrays["projection_components"] = v.projection_.components
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as handle:
-        np.savez(handle, **arrays)
-    return path
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
 
 
-def _read(path: Path) -> tuple[dict, dict]:
-    header, arrays = read_npz_with_header(path, "keyplaces vocabulary", FORMAT_NAME)
+def _read(source: Path | bytes, path: Path | str) -> tuple[dict, dict]:
+    header, arrays = read_npz_with_header(source, "keyplaces vocabulary", FORMAT_NAME, where=path)
     version = header.get("format_version")
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise StateFileError(
@@ -89,12 +96,15 @@ def _read(path: Path) -> tuple[dict, dict]:
     return header, arrays
 
 
-def load_vocabulary(path: str | Path):
-    """Read a vocabulary written by save_vocabulary."""
+def load_vocabulary(source: str | Path | bytes, where: str | None = None):
+    """Read a vocabulary written by save_vocabulary: a path, or the file's bytes (messages then name
+    `where`, the file that holds them)."""
     from keyplaces.vocab.online import OnlineVocabulary
 
-    path = Path(path)
-    header, arrays = _read(path)
+    if not isinstance(source, bytes):
+        source = Path(source)
+    path = where if where is not None else source
+    header, arrays = _read(source, path)
     try:
         vocabulary = OnlineVocabulary(**header["params"])
         v = vocabulary
