@@ -14,7 +14,9 @@ timestamps: times.txt  # one time in seconds per frame, relative to this file
 depth_scale: 5000      # raw depth units per metre (RGB-D only)
 ```
 
-Unknown keys are errors (a typo must not silently drop a value).
+Unknown keys are errors (a typo must not silently drop a value). ORB-SLAM's OpenCV settings files
+(`%YAML:1.0`, `Camera.fx: ...`) are read as well: their left camera's intrinsics, distortion, size
+and frame rate.
 """
 
 from __future__ import annotations
@@ -81,15 +83,52 @@ class CalibrationFile(BaseModel):
         return np.arange(n, dtype=np.float64) / (rate if rate else 1.0)
 
 
+class _OpenCVLoader(yaml.SafeLoader):
+    """YAML as OpenCV's FileStorage writes it: `!!opencv-matrix` nodes become plain mappings."""
+
+
+_OpenCVLoader.add_constructor("tag:yaml.org,2002:opencv-matrix", lambda loader, node: loader.construct_mapping(node))
+
+
+def _from_orbslam_settings(data: dict, source: Path) -> dict:
+    """The keys of this module's schema from an ORB-SLAM2/3 settings file (`Camera.fx` or `Camera1.fx`, ...)."""
+    prefix = next((p for p in ("Camera.", "Camera1.") if f"{p}fx" in data), None)
+    if prefix is None:
+        raise CalibrationError(f"{source}: an OpenCV settings file (%YAML:1.0) without ORB-SLAM's Camera.fx or "
+                               "Camera1.fx keys; keyplaces reads a plain YAML with keys fx, fy, cx, cy (optional "
+                               "distortion, rate_hz, width, height; see README)")
+    kind = data.get("Camera.type", "PinHole")
+    if kind not in ("PinHole", "Rectified"):
+        raise CalibrationError(f"{source}: Camera.type {kind!r}; keyplaces reads pinhole cameras (PinHole) only")
+    out = {key: data[prefix + key] for key in ("fx", "fy", "cx", "cy") if prefix + key in data}
+    distortion = [data.get(prefix + key, 0.0) for key in ("k1", "k2", "p1", "p2")]
+    if prefix + "k3" in data:
+        distortion.append(data[prefix + "k3"])
+    if any(distortion):
+        out["distortion"] = distortion
+    for key, ours in (("Camera.width", "width"), ("Camera.height", "height"), ("Camera.fps", "rate_hz")):
+        if key in data:
+            out[ours] = data[key]
+    return out
+
+
 def parse_calibration_yaml(text: str, source: str | Path) -> CalibrationFile:
-    """Parse the calibration YAML `text` read from `source` (used in messages and to resolve paths)."""
+    """Parse the calibration YAML `text` read from `source` (used in messages and to resolve paths).
+
+    An OpenCV FileStorage file (first line `%YAML:1.0`, as ORB-SLAM's settings files are) is read too:
+    the left (or only) camera's `Camera.fx` / `Camera1.fx` ... `k1 k2 p1 p2 [k3]`, width, height, fps."""
     source = Path(source)
+    opencv = text.lstrip().startswith("%YAML:")
+    if opencv:  # OpenCV writes a directive PyYAML does not take ("%YAML:1.0", not "%YAML 1.0")
+        text = text.lstrip().split("\n", 1)[1] if "\n" in text.lstrip() else ""
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_OpenCVLoader) if opencv else yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
-        where = f":{mark.line + 1}" if mark is not None else ""
+        where = f":{mark.line + 1 + opencv}" if mark is not None else ""
         raise CalibrationError(f"{source}{where}: not valid YAML ({getattr(exc, 'problem', exc)})") from None
+    if opencv and isinstance(data, dict):
+        data = _from_orbslam_settings(data, source)
     if not isinstance(data, dict):
         raise CalibrationError(f"{source}: expected a mapping with keys fx, fy, cx, cy, got {type(data).__name__}")
     try:
@@ -150,6 +189,11 @@ def mono_calibration(calib: CalibrationFile, width: int, height: int, source: Pa
                            distortion=distortion, depth_scale=calib.depth_scale), rectifier
     except CalibrationError as exc:
         raise CalibrationError(f"{source}: {exc}") from None
+
+
+def recorded_camera(calib: CalibrationFile, source: Path) -> tuple:
+    """A sequence's `recorded_cameras` when `calib`, read from `source`, describes its one camera."""
+    return ((str(source), calib.K, tuple(calib.distortion)),) if calib.distorted else ()
 
 
 def find_calibration(data_path: Path, calibration: str | Path | None, beside: list[Path]) -> Path:

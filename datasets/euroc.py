@@ -197,6 +197,9 @@ class EurocSequence(Sequence):
             baseline = None
         self.timestamps = check_timestamps(left_ns.astype(np.float64) * 1e-9, str(mav0 / "cam0" / "data.csv"))
         self.timestamps_ns = left_ns
+        self.calibration_source = str(mav0 / "cam0" / "sensor.yaml")
+        self.recorded_cameras = tuple((str(mav0 / cam / "sensor.yaml"), r.K_in, r.D_in) for cam, r in
+                                      (("cam0", self.left_rectifier), ("cam1", self.right_rectifier)) if r is not None)
         K = self.left_rectifier.K
         try:
             self.calibration = Calibration(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=left.width,

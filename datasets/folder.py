@@ -11,7 +11,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from keyplaces.datasets.calibration_file import find_calibration, mono_calibration, read_calibration_yaml
+from keyplaces.datasets.calibration_file import (find_calibration, mono_calibration, read_calibration_yaml,
+                                                 recorded_camera)
 from keyplaces.datasets.images import read_gray
 from keyplaces.datasets.registry import register
 from keyplaces.errors import DatasetError
@@ -52,6 +53,8 @@ class ImageFolderSequence(Sequence):
         height, width = read_gray(self.files[0]).shape
         self.calibration, self.rectifier = mono_calibration(calib_file, width, height, calib_path,
                                                             str(self.files[0]), undistort)
+        self.calibration_source = str(calib_path)
+        self.recorded_cameras = recorded_camera(calib_file, calib_path)
         self.timestamps = check_timestamps(calib_file.frame_times(len(self.files), calib_path), str(calib_path))
 
     def _load(self, i: int) -> Frame:

@@ -39,8 +39,11 @@ def parse_kitti_calib(path: Path) -> dict[str, np.ndarray]:
             raise CalibrationError(f"{path}:{lineno}: {key.strip()} holds a value that is not a number") from None
         key = key.strip()
         if key.startswith("P") and key[1:].isdigit():
-            if values.size != 12 or not np.all(np.isfinite(values)):
-                raise CalibrationError(f"{path}:{lineno}: {key} has {values.size} numbers, expected 12 finite (3x4)")
+            if values.size != 12:
+                raise CalibrationError(f"{path}:{lineno}: {key} has {values.size} numbers, expected 12 (3x4)")
+            if not np.all(np.isfinite(values)):
+                bad = ", ".join(f"number {i + 1} ({values[i]:g})" for i in np.flatnonzero(~np.isfinite(values)))
+                raise CalibrationError(f"{path}:{lineno}: {key}: {bad} is not finite; expected 12 finite numbers (3x4)")
             mats[key] = values.reshape(3, 4)
     return mats
 
@@ -129,6 +132,7 @@ class KittiSequence(Sequence):
         first = read_gray(self.left_files[0])
         height, width = first.shape
         self.calibration = calibration_from_projections(P_left, P_right, width, height, str(calib_path))
+        self.calibration_source = str(calib_path)
         self.timestamps = self._read_times(seq_dir / "times.txt", len(self.left_files))
         self.gt_poses = self._read_poses(seq_dir)
         self.gt_place_labels = self._read_labels(seq_dir / "place_labels.txt")

@@ -9,7 +9,7 @@ import numpy as np
 
 
 class Rectifier:
-    """Remaps images of a distorted camera (K, D) to an ideal pinhole camera P, rotated by R.
+    """Remaps images of a distorted camera (K, D; kept as K_in, D_in) to an ideal pinhole camera P, rotated by R.
 
     K: (3, 3) float64; D: OpenCV distortion coefficients (4, 5 or 8); R: (3, 3) rotation from the
     original camera frame to the rectified one; P: (3, 3) or (3, 4) projection of the rectified
@@ -18,6 +18,8 @@ class Rectifier:
 
     def __init__(self, K: np.ndarray, D, R: np.ndarray, P: np.ndarray, size: tuple[int, int]):
         self.size = (int(size[0]), int(size[1]))
+        self.K_in = np.asarray(K, dtype=np.float64)
+        self.D_in = tuple(np.asarray(D, dtype=np.float64).reshape(-1).tolist())
         self.P = np.asarray(P, dtype=np.float64)
         self.map1, self.map2 = cv2.initUndistortRectifyMap(
             np.asarray(K, np.float64), np.asarray(D, np.float64), np.asarray(R, np.float64), self.P,

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from keyplaces.datasets.plausibility import accepted_checks, check_calibration
 from keyplaces.errors import DatasetError
 from keyplaces.sequence import Sequence, SequenceView
 
@@ -75,7 +76,9 @@ def check_options(name: str, options: dict, path: Path) -> None:
 
 def open_sequence(path: str | Path, format: str | None = None, start: int = 0, stride: int = 1,
                   limit: int | None = None, **options) -> Sequence:
-    """Open the sequence at `path` with the named loader (detected when None), lazily."""
+    """Open the sequence at `path` with the named loader (detected when None), lazily, its calibration
+    checked for plausibility (keyplaces.datasets.plausibility; option `accept_calibration`, which
+    every loader takes, names the checks to skip)."""
     path = Path(path)
     if format is None:
         format = detect_format(path)
@@ -83,10 +86,12 @@ def open_sequence(path: str | Path, format: str | None = None, start: int = 0, s
         raise DatasetError(f"unknown dataset format {format!r}; expected one of {', '.join(sorted(LOADERS))}")
     elif not path.exists() and format != "synthetic":
         raise DatasetError(f"{path}: no such file or folder")
+    accept = accepted_checks(options.pop("accept_calibration", None), str(path))
     check_options(format, options, path)
     sequence = LOADERS[format].open(path, **options)
     if len(sequence) == 0:
         raise DatasetError(f"{path}: the sequence has no frames")
+    check_calibration(sequence, sequence.calibration_source or str(path), accept)
     if start or stride != 1 or limit is not None:
         sequence = SequenceView(sequence, start, stride, limit)
         if len(sequence) == 0:

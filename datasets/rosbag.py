@@ -31,7 +31,8 @@ import cv2
 import numpy as np
 
 from keyplaces.datasets.association import associate_nearest
-from keyplaces.datasets.calibration_file import find_calibration, mono_calibration, read_calibration_yaml
+from keyplaces.datasets.calibration_file import (find_calibration, mono_calibration, read_calibration_yaml,
+                                                 recorded_camera)
 from keyplaces.datasets.rectify import Rectifier
 from keyplaces.datasets.registry import register
 from keyplaces.errors import CalibrationError, DatasetError
@@ -225,11 +226,16 @@ class RosbagSequence(Sequence):
             calib_file = read_calibration_yaml(calib_path)
             cal, self.rectifiers["left"] = mono_calibration(calib_file, width, height, calib_path,
                                                             f"{left_topic} frame 0", undistort)
+            self.calibration_source = str(calib_path)
+            self.recorded_cameras = recorded_camera(calib_file, calib_path)
             self.calibration = Calibration(fx=cal.fx, fy=cal.fy, cx=cal.cx, cy=cal.cy, width=width, height=height,
                                            distortion=cal.distortion, depth_scale=depth_scale)
             return
         P_left, self.rectifiers["left"], distortion = self._camera_from_info(info, info_topic, left_topic, width,
                                                                             height, undistort)
+        self.calibration_source = f"{bag} {info_topic}"
+        self.recorded_cameras = tuple((f"{bag} {topic}", rectifier.K_in, rectifier.D_in) for topic, rectifier in
+                                      ((info_topic, self.rectifiers["left"]),) if rectifier is not None)
         baseline = None
         if right_topic:
             right_info, right_info_topic = self._camera_info(right_topic)
@@ -242,6 +248,9 @@ class RosbagSequence(Sequence):
                                    "expected a stereo pair of one size")
             P_right, self.rectifiers["right"], _ = self._camera_from_info(right_info, right_info_topic, right_topic,
                                                                          width, height, undistort)
+            if self.rectifiers["right"] is not None:
+                right_rectifier = self.rectifiers["right"]
+                self.recorded_cameras += ((f"{bag} {right_info_topic}", right_rectifier.K_in, right_rectifier.D_in),)
             if not P_right[0, 0] > 0:
                 raise CalibrationError(f"{bag}: {right_info_topic} P has focal length {P_right[0, 0]}; expected > 0")
             baseline = float((P_left[0, 3] - P_right[0, 3]) / P_right[0, 0])

@@ -130,6 +130,8 @@ class TumSequence(Sequence):
         if undistort and calib_file.distorted:
             self.undistorter = undistorter(K, distortion, (width, height))
             K, distortion = self.undistorter.K, ()
+            self.recorded_cameras = ((str(calib_source), calib_file.K, tuple(calib_file.distortion)),)
+        self.calibration_source = str(calib_source)
         try:
             self.calibration = Calibration(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width,
                                            height=height, distortion=distortion, depth_scale=depth_scale)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import cv2
 
-from keyplaces.datasets.calibration_file import find_calibration, mono_calibration, read_calibration_yaml
+from keyplaces.datasets.calibration_file import (find_calibration, mono_calibration, read_calibration_yaml,
+                                                 recorded_camera)
 from keyplaces.datasets.registry import register
 from keyplaces.errors import DatasetError
 from keyplaces.sequence import Sequence, check_timestamps
@@ -64,6 +65,8 @@ class VideoSequence(Sequence):
         calib_file = read_calibration_yaml(calib_path)
         self.calibration, self.rectifier = mono_calibration(calib_file, width, height, calib_path,
                                                             f"{path} frame 0", undistort)
+        self.calibration_source = str(calib_path)
+        self.recorded_cameras = recorded_camera(calib_file, calib_path)
         fps = self._capture.get(cv2.CAP_PROP_FPS)
         fallback = fps if fps and fps > 0 and fps < 1e4 else None
         if calib_file.rate_hz is None and calib_file.timestamps is None and fallback is None:

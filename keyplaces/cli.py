@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 import keyplaces
@@ -71,7 +72,7 @@ def user_errors(fn):
             message = os_error_message(exc)
             if message is None:
                 raise
-        err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
 
     return wrapper
@@ -268,6 +269,9 @@ def eval_results(
     gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (KITTI, TUM or EuRoC); "
                                                "default: the run's sequence")] = None,
     align: Annotated[str, typer.Option(help="auto (sim3 for mono, else se3), se3, sim3, origin or none")] = "auto",
+    allow_partial: Annotated[bool, typer.Option(
+        "--allow-partial", help="score an estimate that pairs with ground truth at under 90 % of the run's frames "
+        "(a cut file) instead of refusing it; a warning says so")] = False,
 ) -> None:
     """Score a results folder against ground truth (ATE, RPE, KITTI metric) and write eval.json."""
     from keyplaces.evaluation.config import EvaluationConfig
@@ -277,7 +281,8 @@ def eval_results(
 
     if align not in ("auto", "se3", "sim3", "origin", "none"):
         raise typer.BadParameter(f"--align {align!r}: expected auto, se3, sim3, origin or none")
-    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align), write=False)
+    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align, allow_partial=allow_partial),
+                                     write=False)
     console.print(evaluation_table(report))
     console.print(run_figures_table(report))
     # written after printing: a folder that cannot be written to keeps the figures on the screen

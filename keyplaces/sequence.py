@@ -29,6 +29,10 @@ class Sequence(ABC):
     gt_place_labels: np.ndarray | None = None
     gt_view_labels: np.ndarray | None = None
     source: str = ""
+    # the file the calibration was read from, and (its file, K (3, 3), distortion) of each camera as recorded
+    # where the loader undistorts or rectifies its images: what the calibration checks name and inspect
+    calibration_source: str = ""
+    recorded_cameras: tuple = ()
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -81,6 +85,8 @@ class SequenceView(Sequence):
         self.format_name = base.format_name
         self.source = base.source
         self.calibration = base.calibration
+        self.calibration_source = base.calibration_source
+        self.recorded_cameras = base.recorded_cameras
         self.timestamps = base.timestamps[indices]
         self.gt_poses = None if base.gt_poses is None else base.gt_poses[indices]
         self.gt_place_labels = None if base.gt_place_labels is None else base.gt_place_labels[indices]
@@ -107,7 +113,7 @@ def check_timestamps(timestamps: np.ndarray, where: str) -> np.ndarray:
         i = int(bad[0]) + 1
         kind = "repeats" if steps[bad[0]] == 0 else "goes backwards"
         raise DatasetError(
-            f"{where}: timestamp of frame {i} ({ts[i]!r}) {kind} after frame {i - 1} ({ts[i - 1]!r}); "
+            f"{where}: timestamp of frame {i} ({float(ts[i])!r}) {kind} after frame {i - 1} ({float(ts[i - 1])!r}); "
             "expected strictly increasing times"
         )
     return ts

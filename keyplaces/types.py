@@ -40,19 +40,26 @@ class Calibration:
     depth_scale: float | None = None
 
     def __post_init__(self) -> None:
+        # plain Python numbers (not numpy scalars), so messages, reprs and JSON show them as people write them
+        for name in ("fx", "fy", "cx", "cy", "baseline_m", "depth_scale"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "distortion", tuple(float(c) for c in self.distortion))
         for name in ("fx", "fy"):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
-                raise CalibrationError(f"focal length {name}={value!r} must be a positive number")
+                raise CalibrationError(f"focal length {name}={value:g} must be a positive number")
         for name in ("cx", "cy"):
             if not np.isfinite(getattr(self, name)):
-                raise CalibrationError(f"principal point {name}={getattr(self, name)!r} is not finite")
+                raise CalibrationError(f"principal point {name}={getattr(self, name):g} is not finite")
         if self.width <= 0 or self.height <= 0:
             raise CalibrationError(f"image size {self.width}x{self.height} must be positive")
         if self.baseline_m is not None and (not np.isfinite(self.baseline_m) or self.baseline_m <= 0):
-            raise CalibrationError(f"stereo baseline {self.baseline_m!r} m must be a positive number")
+            raise CalibrationError(f"stereo baseline {self.baseline_m:g} m must be a positive number")
         if self.depth_scale is not None and (not np.isfinite(self.depth_scale) or self.depth_scale <= 0):
-            raise CalibrationError(f"depth scale {self.depth_scale!r} must be a positive number")
+            raise CalibrationError(f"depth scale {self.depth_scale:g} must be a positive number")
 
     @property
     def K(self) -> np.ndarray:

@@ -22,3 +22,6 @@ class EvaluationConfig(StrictModel):
     revisit_max_angle_deg: float = Field(45.0, ge=0, le=180,
                                          description="revisit ground truth: angle between optical axes, degrees")
     revisit_min_gap_frames: int = Field(50, ge=1, description="revisit ground truth: frames this recent are excluded")
+    min_coverage: float = Field(0.9, ge=0, le=1, description="refuse an estimate that pairs with ground truth at "
+                                "fewer than this share of the run's frames that have an estimate (a cut file)")
+    allow_partial: bool = Field(False, description="score an estimate below min_coverage anyway, with a warning")

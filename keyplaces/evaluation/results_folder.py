@@ -63,8 +63,9 @@ def ground_truth_of_run(summary: dict, config: dict, results_dir: Path) -> tuple
         raise EvaluationError(f"{results_dir / 'summary.json'}: names no sequence (sequence.source); "
                               "pass the ground truth with --gt FILE")
     dataset = config.get("dataset") or {}
+    accepted = {k: v for k, v in (dataset.get("options") or {}).items() if k == "accept_calibration"}
     seq = open_sequence(source, sequence.get("format") or dataset.get("format"), int(dataset.get("start") or 0),
-                        int(dataset.get("stride") or 1), dataset.get("limit"))
+                        int(dataset.get("stride") or 1), dataset.get("limit"), **accepted)
     if seq.gt_poses is None:
         raise EvaluationError(f"sequence {source} has no ground-truth poses; pass them with --gt FILE")
     return np.asarray(seq.timestamps, dtype=np.float64), np.asarray(seq.gt_poses, dtype=np.float64), f"{source}"
@@ -228,6 +229,30 @@ def run_figures(summary: dict, keyplaces: list[dict] | None) -> dict:
     return out
 
 
+def check_coverage(association: dict, summary: dict, estimate: Path, gt_source: str, config: EvaluationConfig) -> None:
+    """Add to `association` the run's frames with an estimate (from summary.json) and the share of them
+    that paired with ground truth; EvaluationError when that share is below `config.min_coverage` (a
+    cut estimate or ground truth scores only the part that is left), a warning with `allow_partial`."""
+    frames = summary.get("frames")
+    if not isinstance(frames, int) or frames <= 0:
+        return
+    with_estimate = frames - len(summary.get("frames_without_estimate") or [])
+    expected = min(with_estimate, association["reference_poses"])
+    if expected <= 0:
+        return
+    coverage = association["pairs"] / expected
+    association.update(run_frames=frames, run_frames_with_estimate=with_estimate, coverage=coverage)
+    if coverage >= config.min_coverage:
+        return
+    message = (f"{estimate}: {association['pairs']} of its {association['estimated_poses']} poses pair with the "
+               f"{association['reference_poses']} of {gt_source}, {100 * coverage:.0f} % of the "
+               f"{expected} the run's frames should give (below {100 * config.min_coverage:.0f} %: a cut estimate or "
+               "ground truth would be scored on the part that is left)")
+    if not config.allow_partial:
+        raise EvaluationError(message + "; pass --allow-partial to score it anyway")
+    log.warning("%s; scored anyway (--allow-partial)", message)
+
+
 def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None = None,
                             config: EvaluationConfig | None = None, write: bool = True) -> dict:
     """Score the trajectories of a results folder against ground truth; write `eval.json` when `write`."""
@@ -262,6 +287,7 @@ def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None 
         log.info("evaluating %s against %s", path, gt_source)
         result = evaluate_trajectory(poses, gt_poses, times, gt_times if times is not None else None,
                                      alignment, config)
+        check_coverage(result["association"], summary, path, gt_source, config)
         out["trajectories"][name] = {"file": path.name, **result}
     keyplaces = read_keyplaces(results_dir)
     candidates = read_loop_candidates(results_dir)
