@@ -97,6 +97,15 @@ def check_distortion(K: np.ndarray, distortion, width: int, height: int, where: 
     shown = "[" + ", ".join(fmt(c) for c in coefficients) + "]"
     radius = np.linalg.norm(ideal - [cx, cy], axis=2)
     radius_d = np.linalg.norm(distorted - [cx, cy], axis=2)
+    long_enough = radius[:, -1] >= 1.0  # a principal point on the border leaves a ray of no length
+    ends, radius, radius_d = ends[long_enough], radius[long_enough], radius_d[long_enough]
+    distorted = distorted[long_enough]
+    folds = ~(np.diff(radius_d, axis=1) > 0)
+    if folds.any():
+        ray, sample = np.argwhere(folds)[0]
+        raise _refuse(where, "distortion", f"distortion {shown} folds the image over itself {fmt(radius[ray, sample])} "
+                      "px from the principal point (the distorted radius stops growing there); expected a distortion "
+                      "that keeps the image in order (OpenCV order k1 k2 p1 p2 [k3])")
     ratio = radius_d[:, -1] / np.maximum(radius[:, -1], 1e-9)
     worst = int(np.argmax(np.maximum(ratio, 1 / np.maximum(ratio, 1e-12))))
     if not np.isfinite(ratio).all() or ratio[worst] > MAX_DISTORTION_RATIO or ratio[worst] < 1 / MAX_DISTORTION_RATIO:
@@ -106,9 +115,3 @@ def check_distortion(K: np.ndarray, distortion, width: int, height: int, where: 
                       f"to ({fmt(ud)}, {fmt(vd)}) px, {fmt(ratio[worst])} times as far from the principal point; "
                       f"expected within a factor of {fmt(MAX_DISTORTION_RATIO)} either way (OpenCV order k1 k2 p1 p2 "
                       "[k3])")
-    folds = np.diff(radius_d, axis=1) <= 0
-    if folds.any():
-        ray, sample = np.argwhere(folds)[0]
-        raise _refuse(where, "distortion", f"distortion {shown} folds the image over itself {fmt(radius[ray, sample])} "
-                      "px from the principal point (the distorted radius stops growing there); expected a distortion "
-                      "that keeps the image in order (OpenCV order k1 k2 p1 p2 [k3])")

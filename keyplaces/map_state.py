@@ -212,8 +212,8 @@ def check_resume_data(header: dict, sequence, map_path: Path) -> None:
                              f"has {len(sequence)} frames; it must hold more than the map's")
     source = header.get("source")
     if source is None:
-        log.warning("%s was saved before keyplaces recorded the data a map came from: only its calibration "
-                    "was checked; make sure this is the sequence it was built from", map_path)
+        log.warning("%s records no data source (saved by an older keyplaces, or not by `keyplaces run`): only "
+                    "its calibration was checked; make sure this is the sequence it was built from", map_path)
         return
     if last < 0:
         return

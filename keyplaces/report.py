@@ -286,6 +286,8 @@ def build_report(results_dir: str | Path, out_path: str | Path | None = None, gt
     try:
         evaluation, evaluation_note = evaluate_results_folder(results_dir, gt_path, write=False), ""
     except EvaluationError as exc:
+        if gt_path is not None:  # asked for by name: a page without it would hide the mistake
+            raise
         evaluation, evaluation_note = None, f"not evaluated against ground truth: {exc}"
     name = (summary.get("sequence") or {}).get("name", results_dir.name)
 
