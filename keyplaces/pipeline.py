@@ -88,6 +88,8 @@ class Pipeline:
         if ds.format == "synthetic":
             options["config"] = self.config.synthetic
         self.sequence = open_sequence(self.data, ds.format, ds.start, ds.stride, ds.limit, **options)
+        if self.resume is not None:  # before anything is written: a map continues only on its own data
+            check_resume_data(read_map_header(self.resume), self.sequence, self.resume)
 
     def write_config(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -96,7 +98,6 @@ class Pipeline:
     def process_frames(self) -> None:
         seq = self.sequence
         if self.resume is not None:
-            check_resume_data(read_map_header(self.resume), seq, self.resume)
             self.system = MappingSystem.load(self.resume)
             if self.system._finished:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")

@@ -79,6 +79,7 @@ def test_resume_on_the_same_data_even_moved(saved, tmp_path):
 def test_resume_refuses_reversed_frames(saved, tmp_path):
     data = copy_of(saved, tmp_path / "reversed", reverse=True)
     assert_user_error(resume(saved, data, tmp_path / "r"), "map.kpmap", "the image of frame 0 here is not the map's")
+    assert not (tmp_path / "r").exists()  # refused before anything is written
 
 
 def test_resume_refuses_another_calibration(saved, tmp_path):
