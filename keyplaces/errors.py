@@ -34,7 +34,7 @@ _OS_ERROR_HINTS = {
     errno.EROFS: "the file system is read-only; choose a place you can write to",
     errno.EEXIST: "a file stands where a folder is needed; remove it or choose another path",
     errno.ENOTDIR: "part of the path is a file, not a folder; choose another path",
-    errno.EISDIR: "it is a folder; expected a file",
+    errno.EISDIR: "expected a file",
     errno.ENOENT: "check the path",
     errno.ENOSPC: "the disk is full; free some space or write elsewhere",
     errno.EDQUOT: "the disk quota is used up; free some space or write elsewhere",

@@ -178,6 +178,15 @@ def test_bad_selection(tmp_path, option, fragments):
     assert_user_error(cli(*run_args(make_kitti(tmp_path / "s", n=4), tmp_path / "r", *option)), *fragments)
 
 
+def test_config_file_binary_or_a_folder(tmp_path):
+    seq = make_kitti(tmp_path / "s", n=3)
+    (tmp_path / "c.bin").write_bytes(bytes(range(200, 256)))
+    assert_user_error(cli(*run_args(seq, tmp_path / "r", "--config", tmp_path / "c.bin")), "c.bin",
+                      "not a text file")
+    assert_user_error(cli(*run_args(seq, tmp_path / "r", "--config", tmp_path)), str(tmp_path), "is a directory",
+                      "expected a file")
+
+
 # ---- where results go ---------------------------------------------------------------------------
 
 def test_out_is_a_file_or_under_one(tmp_path):

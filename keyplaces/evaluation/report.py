@@ -27,9 +27,9 @@ def evaluation_table(report: dict) -> Table:
         table.add_row(label, *values)
 
     row("associated poses", lambda r: f"{r['association']['pairs']} by {r['association']['method']}")
-    row("of estimated / ground truth", lambda r: f"{r['association']['estimated_poses']} / "
+    row("poses: estimate / gt", lambda r: f"{r['association']['estimated_poses']} / "
         f"{r['association']['reference_poses']}")
-    row("share of the run's frames", lambda r: f"{100 * r['association']['coverage']:.0f} % of "
+    row("run frames paired", lambda r: f"{100 * r['association']['coverage']:.0f} % of "
         f"{r['association']['run_frames_with_estimate']}")
     row("alignment", lambda r: r["alignment"]["kind"])
     row("alignment scale", lambda r: r["alignment"]["scale"])
