@@ -106,6 +106,19 @@ def test_bad_calib_txt(tmp_path, calib, fragments):
     assert "np.float64" not in line
 
 
+@pytest.mark.parametrize("clip", [("kitti", "sequences", "00"), ("kitti", "sequences", "06"),
+                                  ("euroc", "V1_01_easy_micro")])
+def test_the_real_clips_pass_the_calibration_checks(clip):
+    from conftest import shared_path
+
+    from keyplaces.datasets import open_sequence
+    from keyplaces.datasets.plausibility import check_calibration
+
+    seq = open_sequence(shared_path(*clip))  # open_sequence checks; checked again here by name
+    check_calibration(seq, "clip")
+    assert len(seq.recorded_cameras) == (2 if clip[0] == "euroc" else 0)
+
+
 def test_implausible_value_accepted_on_purpose(tmp_path):
     seq = make_kitti(tmp_path / "s", calib=f"{P0}\nP1: 100 0 20 -5000 0 100 15 0 0 0 1 0\n")
     assert_user_error(cli("info", seq), "stereo baseline 50 m")

@@ -32,7 +32,7 @@ P0, P1 = "P0: 100 0 20 0 0 100 15 0 0 0 1 0", "P1: 100 0 20 -50 0 100 15 0 0 0 1
 def saved(tmp_path_factory):
     """A sequence of N frames and the map of its first 3 (saved by the pipeline)."""
     folder = tmp_path_factory.mktemp("saved")
-    seq = make_kitti(folder / "seq", n=N)
+    seq = make_kitti(folder / "seq", n=N, size=(80, 60))
     result = cli("run", seq, "--out", folder / "first", "--no-progress", "--limit", "3", "--checkpoint-every", "3")
     assert result.exit_code == 0, result.output
     return {"seq": seq, "map": folder / "first" / "map.kpmap"}
@@ -83,8 +83,8 @@ def test_resume_refuses_reversed_frames(saved, tmp_path):
 
 
 def test_resume_refuses_another_calibration(saved, tmp_path):
-    data = copy_of(saved, tmp_path / "fx", calib=f"{P0.replace('100 0 20', '120 0 20', 1)}\n{P1}\n")
-    assert_user_error(resume(saved, data, tmp_path / "r"), "map.kpmap", "calibration fx 120 differs from the map's 100")
+    data = copy_of(saved, tmp_path / "fx", calib=f"{P0.replace('100 0 20', '600 0 20', 1)}\n{P1}\n")
+    assert_user_error(resume(saved, data, tmp_path / "r"), "map.kpmap", "calibration fx 600 differs from the map's 100")
 
 
 def test_resume_refuses_other_timestamps(saved, tmp_path):
@@ -92,18 +92,21 @@ def test_resume_refuses_other_timestamps(saved, tmp_path):
     assert_user_error(resume(saved, data, tmp_path / "r"), "the timestamps of frames 0-2 here are not the map's")
 
 
-def test_a_map_without_a_data_source_still_resumes_with_a_warning(saved, tmp_path):
-    header, arrays = read_state(saved["map"])
-    header = {k: v for k, v in header.items() if k not in ("source", "format", "format_version")}
-    old = write_state(tmp_path / "old.kpmap", header, arrays.arrays)
-    result = cli("run", saved["seq"], "--out", tmp_path / "r", "--no-progress", "--resume", old, "--limit", str(N))
-    assert result.exit_code == 0, result.output
+def test_a_map_without_a_data_source_still_resumes_with_a_warning(saved, tmp_path, caplog):
     from keyplaces.datasets import open_sequence
     from keyplaces.map_state import check_resume_data
 
+    header, arrays = read_state(saved["map"])
+    header = {k: v for k, v in header.items() if k not in ("source", "format", "format_version")}
+    old = write_state(tmp_path / "old.kpmap", header, arrays.arrays)
+    with caplog.at_level("WARNING", logger="keyplaces.map_state"):
+        check_resume_data(header, open_sequence(saved["seq"]), old)
+    assert "records no data source" in caplog.text and "only its calibration was checked" in caplog.text
+    other = copy_of(saved, tmp_path / "fx", calib=f"{P0.replace('100 0 20', '120 0 20', 1)}\n{P1}\n")
     with pytest.raises(StateFileError, match="calibration fx 120 differs"):
-        other = copy_of(saved, tmp_path / "fx", calib=f"{P0.replace('100 0 20', '120 0 20', 1)}\n{P1}\n")
         check_resume_data(header, open_sequence(other), old)
+    result = cli("run", saved["seq"], "--out", tmp_path / "r", "--no-progress", "--resume", old, "--limit", str(N))
+    assert result.exit_code == 0, result.output
 
 
 # ---- crafted files ------------------------------------------------------------------------------
