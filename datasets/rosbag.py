@@ -234,8 +234,9 @@ class RosbagSequence(Sequence):
         P_left, self.rectifiers["left"], distortion = self._camera_from_info(info, info_topic, left_topic, width,
                                                                             height, undistort)
         self.calibration_source = f"{bag} {info_topic}"
-        self.recorded_cameras = tuple((f"{bag} {topic}", rectifier.K_in, rectifier.D_in) for topic, rectifier in
-                                      ((info_topic, self.rectifiers["left"]),) if rectifier is not None)
+        left_rectifier = self.rectifiers["left"]
+        if left_rectifier is not None:
+            self.recorded_cameras = ((f"{bag} {info_topic}", left_rectifier.K_in, left_rectifier.D_in),)
         baseline = None
         if right_topic:
             right_info, right_info_topic = self._camera_info(right_topic)
@@ -248,8 +249,8 @@ class RosbagSequence(Sequence):
                                    "expected a stereo pair of one size")
             P_right, self.rectifiers["right"], _ = self._camera_from_info(right_info, right_info_topic, right_topic,
                                                                          width, height, undistort)
-            if self.rectifiers["right"] is not None:
-                right_rectifier = self.rectifiers["right"]
+            right_rectifier = self.rectifiers["right"]
+            if right_rectifier is not None:
                 self.recorded_cameras += ((f"{bag} {right_info_topic}", right_rectifier.K_in, right_rectifier.D_in),)
             if not P_right[0, 0] > 0:
                 raise CalibrationError(f"{bag}: {right_info_topic} P has focal length {P_right[0, 0]}; expected > 0")

@@ -78,7 +78,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
         except UnicodeDecodeError as exc:
-            raise ConfigError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a YAML config") from None
+            raise ConfigError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a YAML "
+                              "config") from None
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):

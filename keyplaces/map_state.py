@@ -209,7 +209,7 @@ def check_resume_data(header: dict, sequence, map_path: Path) -> None:
     last = int(header.get("last_frame", -1))
     if len(sequence) <= last:
         raise StateFileError(f"--resume {map_path}: the map holds frames 0-{last} but the sequence selected "
-                             f"has {len(sequence)} frames; it must hold more than the map's")
+                             f"has {len(sequence)}; it must hold the map's {last + 1} at least")
     source = header.get("source")
     if source is None:
         log.warning("%s records no data source (saved by an older keyplaces, or not by `keyplaces run`): only "

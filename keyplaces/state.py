@@ -5,7 +5,8 @@ JSON-able metadata dict; the `header` array holds UTF-8 JSON bytes with the form
 (`FORMAT_NAME`), `format_version`, the keyplaces version, the resolved config, the calibration and
 the stages' metadata. The file is written with allow_pickle=False to a temporary file in the same
 folder and renamed into place, so an interrupted write (Ctrl-C, a crash) leaves the previous file
-whole. Reading uses allow_pickle=False: a map file from a stranger cannot run code. A truncated,
+whole. Reading uses allow_pickle=False: a map file from a stranger cannot run code; and every
+array's declared size is checked before any is read, so it cannot exhaust memory either. A truncated,
 foreign or newer-version file, or an array of the wrong dtype or shape, raises StateFileError
 naming the file and what is wrong.
 """
@@ -92,15 +93,16 @@ def _mib(n_bytes: int) -> str:
     return f"{n_bytes / 2**20:.1f} MiB"
 
 
-def _checked_members(archive: zipfile.ZipFile, where: Path, what: str, stored_bytes: int) -> dict[str, zipfile.ZipInfo]:
+def _checked_members(archive: zipfile.ZipFile, where: Path, what: str,
+                     stored_bytes: int) -> dict[str, zipfile.ZipInfo]:
     """The archive's `.npy` members by array name, after checking every declared size (nothing inflated)."""
     infos = archive.infolist()
     declared = sum(info.file_size for info in infos)
     budget = MAX_INFLATION * max(stored_bytes, 1)
     if declared > budget:
         raise StateFileError(f"{where}: its arrays would take {_mib(declared)} once read from a file of "
-                             f"{_mib(stored_bytes)} (more than {MAX_INFLATION}x; a {what} file keyplaces writes "
-                             "is not compressed): refused before reading, not a file to trust")
+                             f"{_mib(stored_bytes)}, more than {MAX_INFLATION}x (keyplaces writes {what} files "
+                             "uncompressed): refused before reading, not a file to trust")
     members = {}
     for info in infos:
         if not info.filename.endswith(".npy") or info.flag_bits & 0x1:
