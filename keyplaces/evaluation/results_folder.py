@@ -249,7 +249,7 @@ def check_coverage(association: dict, summary: dict, estimate: Path, gt_source: 
                f"{expected} the run's frames should give (below {100 * config.min_coverage:.0f} %: a cut estimate or "
                "ground truth would be scored on the part that is left)")
     if not config.allow_partial:
-        raise EvaluationError(message + "; pass --allow-partial to score it anyway")
+        raise EvaluationError(message + "; `keyplaces eval --allow-partial` scores it anyway")
     log.warning("%s; scored anyway (--allow-partial)", message)
 
 
