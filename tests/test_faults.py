@@ -317,8 +317,7 @@ def test_sigterm_unwinds_so_temporary_folders_go(tmp_path):
     try:
         with pytest.raises(SystemExit) as info:
             with tempfile.TemporaryDirectory(dir=tmp_path) as folder:
-                os.kill(os.getpid(), signal.SIGTERM)
-                signal.pause() if hasattr(signal, "pause") else None
+                os.kill(os.getpid(), signal.SIGTERM)  # the handler runs before this call returns
         assert info.value.code == 128 + signal.SIGTERM
         assert not any(tmp_path.iterdir()), folder
     finally:
