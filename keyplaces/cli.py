@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,10 +12,11 @@ import numpy as np
 import typer
 import typer.core
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 import keyplaces
-from keyplaces.errors import KeyplacesError
+from keyplaces.errors import KeyplacesError, os_error_message
 from keyplaces.logs import setup_logging
 
 
@@ -79,15 +81,22 @@ def _loader_options(calib: Path | None, pairs: list[str] | None) -> dict:
 
 
 def user_errors(fn):
-    """Turn a KeyplacesError into one line on stderr and exit status 2."""
+    """Turn a KeyplacesError, or an operating-system error about a named file (unreadable, not
+    writable, a file where a folder should be, a full disk), into one line on stderr and exit
+    status 2. Anything else is a bug and raises."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except KeyplacesError as exc:
-            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+            message = str(exc)
+        except OSError as exc:
+            message = os_error_message(exc)
+            if message is None:
+                raise
+        err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
 
     return wrapper
 
@@ -206,7 +215,7 @@ def run(
 def _resume_config(resume: Path, config: Path | None, dataset: dict):
     """The config saved in a map file, with the frame selection given now: --start and --stride
     (default 0 and 1) must be the map's, as the frames before its last one must be the same frames;
-    --limit is the one given, none for all the frames (the Pipeline refuses one that ends before the
+    --limit is the one given, none for all the frames (check_resume_data refuses one that ends before the
     map's last frame)."""
     from keyplaces.config import config_from_dict
     from keyplaces.errors import ConfigError
@@ -299,6 +308,9 @@ def eval_results(
     gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (KITTI, TUM or EuRoC); "
                                                "default: the run's sequence")] = None,
     align: Annotated[str, typer.Option(help="auto (sim3 for mono, else se3), se3, sim3, origin or none")] = "auto",
+    allow_partial: Annotated[bool, typer.Option(
+        "--allow-partial", help="score an estimate that pairs with ground truth at under 90 % of the run's frames "
+        "(a cut file) instead of refusing it; a warning says so")] = False,
     calib: RunCalibOpt = None,
     verbose: VerboseOpt = 0,
 ) -> None:
@@ -309,15 +321,19 @@ def eval_results(
     from keyplaces.evaluation.config import EvaluationConfig
     from keyplaces.evaluation.report import evaluation_table, run_figures_table
     from keyplaces.evaluation.results_folder import evaluate_results_folder
+    from keyplaces.results import write_json
 
     if align not in ("auto", "se3", "sim3", "origin", "none"):
         raise typer.BadParameter(f"--align {align!r}: expected auto, se3, sim3, origin or none")
-    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align), calibration=calib)
+    report = evaluate_results_folder(results, gt, EvaluationConfig(alignment=align, allow_partial=allow_partial),
+                                     write=False, calibration=calib)
     if report["trajectories"]:
         console.print(evaluation_table(report))
     else:
         console.print(f"no trajectory errors: {report['ground_truth_note']}", highlight=False, soft_wrap=True)
     console.print(run_figures_table(report))
+    # written after printing: a folder that cannot be written to keeps the figures on the screen
+    write_json(results / "eval.json", report)
     console.print(f"written {results / 'eval.json'}")
 
 
@@ -430,7 +446,13 @@ def config_command(
         raise typer.BadParameter("give --dump (the defaults) or --config FILE (a file resolved over them)")
 
 
+def _exit_on_sigterm(signum, frame) -> None:
+    # SystemExit unwinds the stack, so temporary files and folders are removed on the way out.
+    raise SystemExit(128 + signum)
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     sys.exit(app())
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 import keyplaces
 from keyplaces.config import KeyplacesConfig, dump_config
-from keyplaces.errors import ConfigError, StateFileError
+from keyplaces.errors import StateFileError
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import contact_sheet as place_contact_sheet
 from keyplaces.evaluation import (
@@ -28,6 +28,8 @@ from keyplaces.evaluation import (
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
+from keyplaces.map_state import (check_resume_data, data_source, image_digest, read_map_header,
+                                 save_mapping_system)
 from keyplaces.liveview import LiveView
 from keyplaces.places import make_place_discovery
 from keyplaces.places.figures import plot_windows
@@ -38,6 +40,7 @@ from keyplaces.sequence import Sequence
 from keyplaces.system import MappingSystem, build_mapping_system
 from keyplaces.timing import StageTimer
 from keyplaces.topics import make_topic_model
+from keyplaces.types import Frame
 
 log = logging.getLogger(__name__)
 
@@ -77,13 +80,14 @@ class Pipeline:
         self.sequence: Sequence | None = None
         self.system: MappingSystem | None = None
         self.summary: dict = {}
+        self._first_image: str | None = None  # digest of frame 0's image, for the checkpoints' data source
 
     def run(self) -> RunResult:
         t0 = time.perf_counter()
+        self.open_sequence()
         self.write_dir = prepare_results_folder(self.out_dir, self.overwrite, self.resume)
         try:
-            for step in (self.open_sequence, self.write_config, self.warm_up, self.process_frames,
-                         self.write_results):
+            for step in (self.write_config, self.warm_up, self.process_frames, self.write_results):
                 step()
             self.summary["wall_time_s"] = time.perf_counter() - t0
             write_json(self.write_dir / "summary.json", self.summary)
@@ -101,6 +105,8 @@ class Pipeline:
         if ds.format == "synthetic":
             options["config"] = self.config.synthetic
         self.sequence = open_sequence(self.data, ds.format, ds.start, ds.stride, ds.limit, **options)
+        if self.resume is not None:  # before anything is written: a map continues only on its own data
+            check_resume_data(read_map_header(self.resume), self.sequence, self.resume)
 
     def write_config(self) -> None:
         atomic_write_text(self.write_dir / "config.yaml", dump_config(self.config))
@@ -119,29 +125,33 @@ class Pipeline:
             if self.system._finished:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)
-            if self.system.last_frame >= len(seq):
-                raise ConfigError(f"--resume {self.resume}: the map holds frames up to {self.system.last_frame}, "
-                                  f"but the frames selected end at {len(seq) - 1}; select at least "
-                                  f"{self.system.last_frame + 1} frames (--limit) to continue it")
         else:
             self.system = build_mapping_system(self.config, seq.calibration)
         first = self.system.last_frame + 1
+        frame = None
         for frame in self._frames(seq, first):
             odometry = self.system.process(frame)
             self.live_view.after_frame(frame, odometry, self.system)
             if self.checkpoint_every and (frame.index + 1) % self.checkpoint_every == 0:
-                self._checkpoint()
+                self._checkpoint(frame)
         if self.checkpoint_every:
-            self._checkpoint()
+            self._checkpoint(frame if frame is not None else seq[self.system.last_frame])
         self.system.finish()
         self.live_view.log_new_results(self.system)
         self.live_view.close()
         for name, stats in self.system.timer.samples_s.items():
             self.timer.samples_s[name].extend(stats)
 
-    def _checkpoint(self) -> None:
+    def _checkpoint(self, last: Frame) -> None:
+        """Save the map after frame `last` (the last one processed), with the data it came from."""
         with self.timer.stage("checkpoint"):
-            self.system.save(self.write_dir / CHECKPOINT_NAME)
+            if self._first_image is None:
+                self._first_image = image_digest(last if last.index == 0 else self.sequence[0])
+            ds = self.config.dataset
+            selection = {"start": ds.start, "stride": ds.stride, "limit": ds.limit}
+            source = data_source(self.sequence, self.data, selection, last.index, self._first_image,
+                                 image_digest(last))
+            save_mapping_system(self.system, self.write_dir / CHECKPOINT_NAME, source)
 
     def _frames(self, seq: Sequence, first: int = 0):
         """Frames first.. of `seq`, read under the timer's 'read' stage, with a progress bar when asked."""
@@ -196,7 +206,7 @@ class Pipeline:
             "keyplaces_version": keyplaces.__version__,
             "python": platform.python_version(),
             "sequence": {"name": seq.name, "format": seq.format_name, "source": seq.source,
-                         "frames": n, **seq.calibration.summary()},
+                         "frames": n, **system.calibration.summary()},
             "frames": n,
             **system.figures(),
             "kept_percent": 100.0 * len(keyplace_rows) / n,

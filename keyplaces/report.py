@@ -291,6 +291,8 @@ def build_report(results_dir: str | Path, out_path: str | Path | None = None, gt
         evaluation_note = (f"not evaluated against ground truth: {evaluation['ground_truth_note']}"
                            if evaluation.get("ground_truth_note") else "")
     except EvaluationError as exc:
+        if gt_path is not None:  # asked for by name: a page without it would hide the mistake
+            raise
         evaluation, evaluation_note = None, f"not evaluated against ground truth: {exc}"
     name = (summary.get("sequence") or {}).get("name", results_dir.name)
 

@@ -80,7 +80,8 @@ def plot_windows(snapshots: list[WindowSnapshot], path: str | Path, title: str |
         heading.append(f"{len(shown)} of {total} windows, evenly spaced")
     if heading:
         fig.suptitle(" - ".join(heading), fontsize=10)
-    fig.subplots_adjust(left=0.05, right=0.99, top=1 - 0.75 / (2.9 * rows + 0.9), bottom=0.9 / (2.9 * rows + 0.9) + 0.03)
+    height = 2.9 * rows + 0.9
+    fig.subplots_adjust(left=0.05, right=0.99, top=1 - 0.75 / height, bottom=0.9 / height + 0.03)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)

@@ -282,6 +282,7 @@ def test_keyplace_captions_carry_the_place_group():
 
     from keyplaces.pipeline import keyplace_captions
 
-    records = [SimpleNamespace(keyplace=SimpleNamespace(id=i, representative_id=f)) for i, f in enumerate((12, 80, 612))]
+    records = [SimpleNamespace(keyplace=SimpleNamespace(id=i, representative_id=f))
+               for i, f in enumerate((12, 80, 612))]
     assert keyplace_captions(records, np.array([0, 1, 0])) == ["#0 place 0 frame 12", "#1 place 1 frame 80",
                                                                 "#2 place 0 frame 612"]

@@ -237,6 +237,30 @@ def run_figures(summary: dict, keyplaces: list[dict] | None) -> dict:
     return out
 
 
+def check_coverage(association: dict, summary: dict, estimate: Path, gt_source: str, config: EvaluationConfig) -> None:
+    """Add to `association` the run's frames with an estimate (from summary.json) and the share of them
+    that paired with ground truth; EvaluationError when that share is below `config.min_coverage` (a
+    cut estimate or ground truth scores only the part that is left), a warning with `allow_partial`."""
+    frames = summary.get("frames")
+    if not isinstance(frames, int) or frames <= 0:
+        return
+    with_estimate = frames - len(summary.get("frames_without_estimate") or [])
+    expected = min(with_estimate, association["reference_poses"])
+    if expected <= 0:
+        return
+    coverage = association["pairs"] / expected
+    association.update(run_frames=frames, run_frames_with_estimate=with_estimate, coverage=coverage)
+    if coverage >= config.min_coverage:
+        return
+    message = (f"{estimate}: {association['pairs']} of its {association['estimated_poses']} poses pair with the "
+               f"{association['reference_poses']} of {gt_source}, {100 * coverage:.0f} % of the "
+               f"{expected} the run's frames should give (below {100 * config.min_coverage:.0f} %: a cut estimate or "
+               "ground truth would be scored on the part that is left)")
+    if not config.allow_partial:
+        raise EvaluationError(message + "; `keyplaces eval --allow-partial` scores it anyway")
+    log.warning("%s; scored anyway (--allow-partial)", message)
+
+
 def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None = None,
                             config: EvaluationConfig | None = None, write: bool = True,
                             calibration: str | Path | None = None) -> dict:
@@ -279,6 +303,7 @@ def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None 
         log.info("evaluating %s against %s", path, gt_source)
         result = evaluate_trajectory(poses, gt_poses, times, gt_times if times is not None else None,
                                      alignment, config)
+        check_coverage(result["association"], summary, path, gt_source, config)
         out["trajectories"][name] = {"file": path.name, **result}
     keyplaces = read_keyplaces(results_dir)
     candidates = read_loop_candidates(results_dir)
