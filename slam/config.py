@@ -35,6 +35,15 @@ class StereoConfig(StrictModel):
     guided_search_px: int = Field(3, ge=1, description="tracked frames: patch search either side of the right "
                                   "column a landmark predicts")
     rgbd_virtual_baseline_m: float = Field(0.08, gt=0.0, description="baseline of the virtual right camera for RGB-D")
+    estimate_disparity_offset: bool = Field(
+        False, description="stereo: estimate, online, a constant offset of the measured disparities (a calibration "
+        "error of the rectified pair) from landmarks triangulated by the motion between keyframes, and correct it")
+    min_disparity_offset_px: float = Field(
+        0.15, ge=0.0, description="an estimated offset smaller than this is not applied (the estimate's systematic "
+        "uncertainty)")
+    offset_min_motion_baselines: float = Field(
+        4.0, gt=0.0, description="a landmark serves that estimate when the two keyframes it is triangulated from "
+        "are at least this many stereo baselines apart")
 
 
 class TrackingConfig(StrictModel):
@@ -51,6 +60,12 @@ class TrackingConfig(StrictModel):
     skip_ransac_inlier_ratio: float | None = Field(0.6, gt=0.0, le=1.0, description="no RANSAC when refining the "
                                                    "motion prediction makes this share of the matches inliers")
     min_inliers: int = Field(25, ge=6, description="fewer PnP inliers than this is a tracking loss")
+    refine_min_inlier_share: float = Field(
+        1.0, gt=0.0, description="the stereo motion-only refinement over the second, narrower search is kept when "
+        "its inliers are at least this share of the first search's PnP inliers (else the PnP pose is kept and the "
+        "frame's stereo is not used). The second search's alignment drops matches, so 1.0 rejects most "
+        "refinements; 0.5 keeps them, which pays only with stereo.estimate_disparity_offset where the pair's "
+        "disparities carry an offset")
     max_jump_m: float = Field(10.0, gt=0.0, description="a pose farther than this from the prediction is a loss")
     max_jump_deg: float = Field(45.0, gt=0.0)
     align_tracks: bool = Field(True, description="move tracked keypoints to sub-pixel positions by KLT from the "

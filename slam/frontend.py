@@ -43,6 +43,7 @@ from keyplaces.slam.geometry import back_project, invert, project, rotation_angl
 from keyplaces.slam.keyframes import KeyframePolicy
 from keyplaces.slam.landmarks import LandmarkStore
 from keyplaces.slam.stereo import DepthMeasurements, StereoMatcher, depth_from_rgbd
+from keyplaces.slam.stereo_offset import DisparityOffsetEstimator
 from keyplaces.slam.tracking import Matches, estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
 from keyplaces.slam.types import FrameOdometry, KeyframeRecord
 from keyplaces.types import Calibration, FeatureTrack, Frame, SensorKind
@@ -89,6 +90,9 @@ class FrontEnd:
         self._mono_reference: dict | None = None
         self._last_index = -1
         self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
+        self.disparity_offset = (DisparityOffsetEstimator(config.stereo.min_disparity_offset_px)
+                                 if stereo_matcher is not None
+                                 and config.stereo.estimate_disparity_offset else None)
 
     # ------------------------------------------------------------------ per frame
     def process(self, frame: Frame) -> FrameOdometry:
@@ -325,14 +329,15 @@ class FrontEnd:
                                      estimate.T_c_w)
         u_right = np.full(len(features), np.nan, np.float32)
         depth_m = np.full(len(features), np.nan, np.float32)
-        if refined is not None and refined.inliers.sum() >= estimate.inliers.sum():
+        if refined is not None and refined.inliers.sum() >= max(cfg.min_inliers,
+                                                              cfg.refine_min_inlier_share * estimate.inliers.sum()):
             T_w_c = invert(refined.T_c_w)
             inlier_rows = matches.landmark_rows[refined.inliers]
             inlier_kps = kp_ids[refined.inliers]
             u_right[inlier_kps] = tracked_depth.u_right[refined.inliers]
             depth_m[inlier_kps] = tracked_depth.depth_m[refined.inliers]
         else:
-            # The wider match set did not refine better: keep the RANSAC inliers of the first search.
+            # The second search's refinement kept too few inliers: keep the RANSAC inliers of the first search.
             inlier_rows, inlier_kps = first_rows[estimate.inliers], first_kps[estimate.inliers]
         # A keypoint that has slid away from its track's first observation is not recorded in the track
         # ("skip": the landmark is still matched and carried on from it) or ends the track there
@@ -381,6 +386,7 @@ class FrontEnd:
         timing["bookkeeping"] += time.process_time() - t6
         t7 = time.process_time()
         self._adjust(record)
+        self._measure_disparity_offset(record)
         timing["bundle_adjustment"] += time.process_time() - t7
         self._T_w_last = record.T_w_c
         out = self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "tracked", True,
@@ -547,6 +553,48 @@ class FrontEnd:
                 kf.T_prev_cur = invert(self.keyframes[kf.previous_id].T_w_c) @ kf.T_w_c
         if result.covariance_last is not None and window[-1].id == record.id:
             record.covariance = self._link_covariance(record, result.covariance_last)
+
+    def _measure_disparity_offset(self, record: KeyframeRecord) -> None:
+        """Stereo: pair the new keyframe's stereo disparities with the depths its landmarks get by
+        triangulation from it and the window keyframe farthest from it that sees them (the motion
+        baseline), feed the disparity-offset estimator, and apply its new estimate to the matcher
+        and to the window's right-image columns."""
+        estimator = self.disparity_offset
+        if estimator is None:
+            return
+        bf = self.calibration.fx * self.adjuster.baseline_m
+        min_distance = self.config.stereo.offset_min_motion_baselines * self.adjuster.baseline_m
+        centre = record.T_w_c[:3, 3]
+        window = set(self._window) - {record.id}
+        by_keyframe: dict[int, list[tuple[int, int]]] = {}
+        for f in np.flatnonzero((record.landmark_ids >= 0) & np.isfinite(record.u_right)).tolist():
+            lm = self.store.landmarks.get(int(record.landmark_ids[f]))
+            if lm is None:
+                continue
+            seen = [(float(np.linalg.norm(self.keyframes[k].T_w_c[:3, 3] - centre)), k, fk)
+                    for k, fk in lm.keyframe_features.items() if k in window]
+            if seen:
+                distance, k, fk = max(seen)
+                if distance >= min_distance:
+                    by_keyframe.setdefault(k, []).append((fk, f))
+        motion, measured = [], []
+        T_c_w = invert(record.T_w_c)
+        for k, pairs in sorted(by_keyframe.items()):
+            earlier = self.keyframes[k]
+            fa, fb = np.array(pairs, np.int64).T
+            X, ok = self._triangulate(earlier.keypoints[fa].astype(np.float64), record.keypoints[fb].astype(np.float64),
+                                      invert(earlier.T_w_c), T_c_w)
+            z = transform(T_c_w, X[ok])[:, 2]
+            motion.append(bf / z)
+            measured.append(record.keypoints[fb[ok], 0] - record.u_right[fb[ok]] + estimator.offset_px)
+        if not motion:
+            return
+        change = estimator.add(np.concatenate(motion), np.concatenate(measured))
+        if change:
+            self.stereo_matcher.disparity_offset_px = estimator.offset_px
+            for kf_id in self._window:
+                self.keyframes[kf_id].u_right += np.float32(change)
+            log.debug("disparity offset %.3f px", estimator.offset_px)
 
     def _link_covariance(self, record: KeyframeRecord, covariance: np.ndarray) -> np.ndarray:
         """The adjustment's covariance of a keyframe's link assumes its associations are right. A

@@ -93,7 +93,11 @@ def front_end_state_arrays(front_end: FrontEnd) -> tuple[dict[str, np.ndarray], 
         "recent_left": np.array([fe._recent_left[i] for i in sorted(fe._recent_left)], np.uint8).reshape(
             -1, fe.calibration.height, fe.calibration.width),
     })
+    if fe.disparity_offset is not None:
+        arrays["disparity_offset_samples"] = np.asarray(fe.disparity_offset.samples_, np.float64).reshape(-1, 3)
     meta = {
+        "disparity_offset": None if fe.disparity_offset is None else {
+            "offset_px": fe.disparity_offset.offset_px, "batches": fe.disparity_offset.batches_},
         "segments": fe.segments,
         "timing_s": fe.timing_s,
         "last_keyframe": None if fe._last_keyframe is None else fe._last_keyframe.id,
@@ -205,6 +209,12 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
     recent = arrays.get("recent_left_frame", np.int64, (None,))
     images = arrays.get("recent_left", np.uint8, (len(recent), fe.calibration.height, fe.calibration.width))
     fe._recent_left = {int(i): image.copy() for i, image in zip(recent, images)}
+    saved_offset = meta.get("disparity_offset")     # maps from before the estimator: none
+    if fe.disparity_offset is not None and saved_offset is not None:
+        fe.disparity_offset.samples_ = arrays.get("disparity_offset_samples", np.float64, (None, 3)).copy()
+        fe.disparity_offset.offset_px = float(saved_offset["offset_px"])
+        fe.disparity_offset.batches_ = int(saved_offset["batches"])
+        fe.stereo_matcher.disparity_offset_px = fe.disparity_offset.offset_px
     fe.segments = [dict(s) for s in meta["segments"]]
     fe.timing_s = {step: float(meta["timing_s"].get(step, 0.0)) for step in fe.timing_s}
     last = meta["last_keyframe"]

@@ -58,12 +58,15 @@ class StereoMatcher:
     Candidates lie within `row_tolerance_px` (scaled by the keypoint's octave) and the disparity
     range; the best descriptor match must also be the right keypoint's best (left-right check);
     the disparity is refined to sub-pixel by a SAD patch search along the row and a parabola fit.
+    `disparity_offset_px` is subtracted from every measured disparity (the pair's calibration
+    error, estimated online by `DisparityOffsetEstimator`); u_right is corrected with it.
     """
 
     def __init__(self, fx: float, baseline_m: float, config: StereoConfig):
         self.fx = fx
         self.baseline_m = baseline_m
         self.config = config
+        self.disparity_offset_px = 0.0
 
     def match(self, left: Features, right: Features, left_image: np.ndarray,
               right_image: np.ndarray) -> DepthMeasurements:
@@ -92,7 +95,7 @@ class StereoMatcher:
         if len(left_ids) == 0:
             return DepthMeasurements(depth, u_right)
         d, ok = self._subpixel(left.keypoints[left_ids], right.keypoints[right_ids, 0], left_image, right_image)
-        left_ids, d = left_ids[ok], d[ok]
+        left_ids, d = left_ids[ok], d[ok] - np.float32(self.disparity_offset_px)
         u_r = left.keypoints[left_ids, 0] - d
         z = self.fx * self.baseline_m / np.maximum(d, 1e-6)
         ok = (d >= max(cfg.min_disparity_px, 1e-3)) & (z <= cfg.max_depth_m)
@@ -118,15 +121,16 @@ class StereoMatcher:
             return DepthMeasurements(depth, u_right)
         start = np.ascontiguousarray(left_xy[valid], dtype=np.float32).reshape(-1, 1, 2)
         guess = start.copy()
-        guess[:, 0, 0] = predicted_u_right[valid]
+        predicted = (predicted_u_right[valid] - self.disparity_offset_px).astype(np.float32)
+        guess[:, 0, 0] = predicted
         w = 2 * cfg.subpixel_window_px + 1
         found, status, _ = cv2.calcOpticalFlowPyrLK(
             left_image, right_image, start, guess, winSize=(w, w), maxLevel=0,
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         found = found.reshape(-1, 2)
-        d = (left_xy[valid, 0] - found[:, 0]).astype(np.float32)
+        d = (left_xy[valid, 0] - found[:, 0] - self.disparity_offset_px).astype(np.float32)
         ok = ((status.ravel() == 1) & (np.abs(found[:, 1] - left_xy[valid, 1]) <= cfg.row_tolerance_px)
-              & (np.abs(found[:, 0] - predicted_u_right[valid]) <= search_px))
+              & (np.abs(found[:, 0] - predicted) <= search_px))
         z = self.fx * self.baseline_m / np.maximum(d, 1e-6)
         ok &= (d >= max(cfg.min_disparity_px, 1e-3)) & (d <= cfg.max_disparity_px) & (z <= cfg.max_depth_m)
         depth[valid[ok]] = z[ok]

@@ -210,3 +210,39 @@ def test_kitti00_mono_starts_early_with_a_covariance_and_tracks_up_to_scale():
     ate = absolute_trajectory_error(poses[measured], gt[measured], "sim3")
     path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
     assert ate.stats.rmse <= 0.01 * path, f"Sim(3) ATE {ate.stats.rmse:.2f} m over {path:.0f} m"
+
+
+def test_disparity_offset_estimator_recovers_a_planted_offset_whatever_each_batch_scale():
+    from keyplaces.slam.stereo_offset import DisparityOffsetEstimator
+
+    rng = np.random.default_rng(3)
+    for planted in (-0.25, 0.0, 0.4):
+        estimator = DisparityOffsetEstimator(min_offset_px=0.0)
+        for batch in range(8):
+            scale = 1.0 + 0.01 * (batch - 4)            # the odometry's scale, different per keyframe
+            true = rng.uniform(4.0, 50.0, 150)
+            measured = true + planted + rng.normal(0.0, 0.15, 150)
+            measured[:3] += 20.0                         # a few mismatches
+            estimator.add(true / scale, measured)
+        assert abs(estimator.offset_px - planted) < 0.05, (planted, estimator.offset_px)
+    small = DisparityOffsetEstimator(min_offset_px=0.15)
+    small.add(np.linspace(4, 50, 300), np.linspace(4, 50, 300) + 0.1)
+    assert small.offset_px == 0.0
+
+
+@pytest.mark.slow
+def test_kitti06_with_the_disparity_offset_estimated(kitti06):
+    """KITTI 06's rectified pair measures disparities about 0.2 px short (ORB-SLAM3 finds the same ones);
+    with the offset estimated online and the stereo refinement kept, the scale comes right."""
+    config = FrontEndConfig(tracking={"refine_min_inlier_share": 0.5}, stereo={"estimate_disparity_offset": True},
+                            features={"n_features": 2000})
+    front_end = build_front_end(config, kitti06.calibration, seed=0)
+    for i in range(len(kitti06)):
+        front_end.process(kitti06[i])
+    assert -0.35 < front_end.disparity_offset.offset_px < -0.1
+    _, poses, measured = front_end.trajectory()
+    gt = kitti06.gt_poses
+    distance = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
+    assert measured.all()
+    assert np.linalg.norm(poses[-1, :3, 3] - gt[-1, :3, 3]) <= 0.01 * distance
+    assert absolute_trajectory_error(poses, gt, "se3").stats.rmse <= 0.07
