@@ -1,5 +1,5 @@
 """keyplaces' front end beside ORB-SLAM3 on the same clips: `python3 benchmarks/peers.py [kitti06|kitti00|both]
-[--orb-vocabulary FILE] [--config FILE]`.
+[--orb-vocabulary FILE] [--config FILE] [--disparity-offset]`.
 
 Prints one table: per sequence and system, the frames with a pose, ATE (SE(3) for stereo, Sim(3) for
 mono, over the frames both systems give a pose for), the final-position error as a share of the
@@ -15,7 +15,9 @@ to install it and prints keyplaces alone. It needs a DBoW2 ORB vocabulary in ORB
 Its settings file is written here from the sequence's calibration (ORB-SLAM3's old-style keys,
 2,000 ORB features on 8 levels, far points beyond 40 baselines). CPU time is the whole process's,
 so ORB-SLAM3's tracking, local-mapping and loop-closing threads are all counted; OpenCV, OpenMP and
-BLAS are set to one thread.
+BLAS are set to one thread. --disparity-offset runs keyplaces with the stereo pair's disparity offset
+estimated online (frontend.stereo.estimate_disparity_offset), the stereo refinement of every tracked
+frame kept (frontend.tracking.refine_min_inlier_share 0.5) and ORB-SLAM3's 2,000 features.
 """
 
 from __future__ import annotations
@@ -136,9 +138,15 @@ def main() -> None:
     parser.add_argument("which", nargs="?", default="both", choices=("kitti06", "kitti00", "both"))
     parser.add_argument("--orb-vocabulary", type=Path, default=None, help="DBoW2 ORB vocabulary (text) for ORB-SLAM3")
     parser.add_argument("--config", type=Path, default=None, help="keyplaces YAML config (default: the defaults)")
+    parser.add_argument("--disparity-offset", action="store_true",
+                        help="keyplaces with the disparity offset estimated, the stereo refinement kept, 2,000 features")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    config = load_config(args.config)
+    overrides = None
+    if args.disparity_offset:
+        overrides = {"frontend": {"stereo": {"estimate_disparity_offset": True},
+                                  "tracking": {"refine_min_inlier_share": 0.5}, "features": {"n_features": 2000}}}
+    config = load_config(args.config, overrides)
     have_orb = importlib.util.find_spec("pyorbslam3") is not None
     if not have_orb:
         print(INSTALL, file=sys.stderr)
