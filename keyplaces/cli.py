@@ -25,8 +25,10 @@ def _type_of_valued_options(self, ctx):
     return None if self.is_flag or self.count else _display_type_rich(self, ctx)
 
 
-_display_type_rich = typer.core.TyperOption.display_type_rich
-typer.core.TyperOption.display_type_rich = _type_of_valued_options
+# Releases of typer before display_type_rich show no type for flags, so there is nothing to mend.
+_display_type_rich = getattr(typer.core.TyperOption, "display_type_rich", None)
+if _display_type_rich is not None:
+    typer.core.TyperOption.display_type_rich = _type_of_valued_options
 
 app = typer.Typer(
     name="keyplaces",
