@@ -46,6 +46,12 @@ log = logging.getLogger(__name__)
 STAGES = ("frontend", "vocabulary", "topics", "places", "loopclosure")
 
 
+def appearance_keyframe_id(frame_index: int) -> int:
+    """The id under which a frame without a pose keeps its features: negative, so that it is never a
+    front-end keyframe id nor a pose-graph node."""
+    return -1 - frame_index
+
+
 @dataclass
 class KeyPlaceRecord:
     """A selected key-place and where it sits in the map. node_id: its pose-graph node, or None when
@@ -124,6 +130,8 @@ class MappingSystem:
         self.state.frame_status[odometry.index] = odometry.status
         if odometry.is_keyframe:
             self._remember_keyframe(odometry)
+        elif not odometry.pose_measured:
+            self._remember_appearance_keyframe(odometry)
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(odometry.ended_tracks)
             indexed_by = self.vocabulary.version  # an update the frame triggers maps its bag by Γ
@@ -164,6 +172,13 @@ class MappingSystem:
         record = self.front_end.keyframe(kf_id)
         self._keyframe_data[kf_id] = KeyframeData(record.keypoints, record.descriptors, record.points_c,
                                                   frame_id=odometry.index)
+
+    def _remember_appearance_keyframe(self, odometry: FrameOdometry) -> None:
+        """A frame without a pose keeps its own features, with no 3D points, under its appearance
+        keyframe id: should it represent a key-place, loop closure checks it by two-view geometry."""
+        no_points = np.full((len(odometry.keypoints), 3), np.nan, np.float32)
+        self._keyframe_data[appearance_keyframe_id(odometry.index)] = KeyframeData(
+            odometry.keypoints, odometry.descriptors, no_points, frame_id=odometry.index)
 
     def _apply_vocabulary_update(self, update: VocabularyUpdate) -> None:
         with self.timer.stage("topics"):
@@ -260,9 +275,15 @@ class MappingSystem:
         in_graph.append(kf_id)
 
     def _add_keyplace(self, keyplace: KeyPlace) -> None:
-        kf_id = self.state.frame_keyframe.get(keyplace.representative_id)
         record = KeyPlaceRecord(keyplace, None)
         self.keyplaces_.append(record)
+        appearance_id = appearance_keyframe_id(keyplace.representative_id)
+        if appearance_id in self._keyframe_data:
+            # no pose: no pose-graph node, but a map entry that two-view checks can link to its place
+            record.note = "representative frame has no pose: linked to places by two-view geometry only"
+            self._query_and_store(keyplace, appearance_id)
+            return
+        kf_id = self.state.frame_keyframe.get(keyplace.representative_id)
         if kf_id is None or kf_id not in self._keyframe_data:
             record.note = "representative frame has no keyframe with features"
             return
@@ -276,11 +297,15 @@ class MappingSystem:
                     record.note = str(exc)
                     return
         record.node_id = kf_id
+        with self.loop_timer.stage("graph_update"):
+            self.graph.update()
+        self._query_and_store(keyplace, kf_id)
+
+    def _query_and_store(self, keyplace: KeyPlace, kf_id: int) -> None:
+        """Match the key-place's keyframe `kf_id` against the map's earlier key-places, then store it."""
         keyframe = self._keyframe_data[kf_id]
         bag = sp.csr_matrix(self.vocabulary.bag_of_words(keyframe.descriptors), dtype=np.float64)
         entry = KeyPlaceEntry(keyplace.id, kf_id, keyplace.representative_id, keyframe, bag)
-        with self.loop_timer.stage("graph_update"):
-            self.graph.update()
         with self.loop_timer.stage("keyplace_query_and_check"):
             self.loop_closer.close(entry, self.graph)
 

@@ -8,6 +8,10 @@ removes loops whose residual shows they fight the rest of the graph. A check who
 loosely fixed for a factor but agrees with the graph still makes the two key-places one place
 (`LoopCandidate.same_place`, which joins their place groups). Every candidate, accepted or not,
 is recorded for `loops.json`.
+
+A key-place without 3D points (its representative frame had no pose, or mono before its
+initialisation) is checked by two-view geometry instead (`TwoViewVerifier`): a pair it accepts is
+a same-place link, never a loop factor, as it measures no pose.
 """
 
 from __future__ import annotations
@@ -19,9 +23,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.loopclosure.config import LoopClosureConfig, get_verifier
+from keyplaces.loopclosure.config import LoopClosureConfig, get_two_view_verifier, get_verifier
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph
-from keyplaces.loopclosure.verification import WEAK_GEOMETRY, KeyframeData, LoopVerifier
+from keyplaces.loopclosure.verification import WEAK_GEOMETRY, KeyframeData, LoopVerifier, TwoViewVerifier
 from keyplaces.types import Calibration
 
 log = logging.getLogger(__name__)
@@ -31,7 +35,8 @@ log = logging.getLogger(__name__)
 class KeyPlaceEntry:
     """What the map keeps of one key-place.
 
-    node_id: its pose-graph node (the representative keyframe's id). frame_id: the representative
+    node_id: its pose-graph node (the representative keyframe's id; a negative id, in no graph, for a
+    representative frame without a pose, keyplaces.system.appearance_keyframe_id). frame_id: the representative
     frame. keyframe: the representative keyframe's features and 3D points. bag: (1, n_words)
     float64 CSR word counts of the representative keyframe's descriptors in the vocabulary's
     current version (`KeyPlaceMap.requantise` re-indexes them at every vocabulary update).
@@ -64,7 +69,8 @@ class LoopCandidate:
     None when it got no pose that far. chi2: the pose's innovation against the graph's estimate.
     same_place: the two key-places are verified views of one place, which joins their place
     groups: an accepted loop, or a check whose pose its inliers fix too loosely for a loop factor
-    (WEAK_GEOMETRY) but which agrees with the graph within the innovation gate. On the 5-area world
+    (WEAK_GEOMETRY) but which agrees with the graph within the innovation gate, or a two-view check
+    of a key-place without 3D points (reason SAME_PLACE_TWO_VIEW, never accepted). On the 5-area world
     every such pose was within 0.9 m of the ground truth (48 of 48 over five worlds); as factors
     they would have bent the graph, as place links they close the revisits the bound turns away.
     """
@@ -153,14 +159,17 @@ class LoopCloser:
     excluded_recent: the most recent key-places never taken as candidates; robust_kernel,
     robust_k: the loop factor's noise model; innovation_chi2: a verified loop whose innovation
     against the current estimate exceeds this is rejected before it is added; residual_chi2: a
-    loop whose residual exceeds this after optimisation is removed again.
+    loop whose residual exceeds this after optimisation is removed again. two_view: the check of a
+    pair where either key-place has no pose-graph node, or the candidate too few 3D points for
+    `verifier` (None: such pairs are not checked).
     """
 
     def __init__(self, verifier: LoopVerifier, calibration: Calibration, top_k: int = 3,
                  similarity_threshold: float = 0.1, excluded_recent: int = 3, robust_kernel: str = "huber",
                  robust_k: float = 1.345, innovation_chi2: float = 400.0, residual_chi2: float = 16.81,
-                 max_extra_iterations: int = 50):
+                 max_extra_iterations: int = 50, two_view: TwoViewVerifier | None = None):
         self.verifier = verifier
+        self.two_view = two_view
         self.calibration = calibration
         self.top_k = top_k
         self.similarity_threshold = similarity_threshold
@@ -189,8 +198,12 @@ class LoopCloser:
             candidate = LoopCandidate(entry.keyplace_id, other.keyplace_id, entry.keyframe_frame,
                                       other.keyframe_frame, float(scores[i]))
             results.append(candidate)
-            if other.node_id not in pose_graph or entry.node_id not in pose_graph:
-                candidate.reason = "not a pose-graph node"
+            metric = other.node_id in pose_graph and entry.node_id in pose_graph
+            if not (metric and self._has_points(other.keyframe)):
+                if self.two_view is not None:
+                    self._link_by_two_view(candidate, entry, other)
+                else:
+                    candidate.reason = "not a pose-graph node" if not metric else "no 3D points"
                 continue
             check = self.verifier.verify(entry.keyframe, other.keyframe, self.calibration)
             candidate.n_matches, candidate.n_inliers = check.n_matches, check.n_inliers
@@ -227,11 +240,23 @@ class LoopCloser:
         return results
 
 
+    def _has_points(self, keyframe: KeyframeData) -> bool:
+        """Enough 3D points for the metric check (`LoopVerifier.min_inliers`)."""
+        points = keyframe.points_c
+        return int(np.count_nonzero(np.isfinite(points).all(axis=1) & (points[:, 2] > 0))) >= self.verifier.min_inliers
+
+    def _link_by_two_view(self, candidate: LoopCandidate, entry: KeyPlaceEntry, other: KeyPlaceEntry) -> None:
+        check = self.two_view.verify(entry.keyframe, other.keyframe, self.calibration)
+        candidate.n_matches, candidate.n_inliers = check.n_matches, check.n_inliers
+        candidate.reason = check.reason
+        candidate.same_place = check.accepted
+
+
 def get_loop_closer(config: LoopClosureConfig, calibration: Calibration) -> LoopCloser:
     return LoopCloser(
         get_verifier(config), calibration, top_k=config.top_k_candidates,
         similarity_threshold=config.similarity_threshold, excluded_recent=config.excluded_recent_keyplaces,
         robust_kernel=config.robust_kernel, robust_k=config.robust_k,
         innovation_chi2=config.innovation_chi2_threshold, residual_chi2=config.residual_chi2_threshold,
-        max_extra_iterations=config.max_extra_iterations,
+        max_extra_iterations=config.max_extra_iterations, two_view=get_two_view_verifier(config),
     )

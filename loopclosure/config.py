@@ -8,7 +8,7 @@ from pydantic import Field
 
 from keyplaces.config_base import StrictModel
 from keyplaces.loopclosure.posegraph import CHI2_6DOF_99, PoseGraph, SparsePoseGraph
-from keyplaces.loopclosure.verification import LoopVerifier
+from keyplaces.loopclosure.verification import LoopVerifier, TwoViewVerifier
 
 
 class LoopClosureConfig(StrictModel):
@@ -44,6 +44,16 @@ class LoopClosureConfig(StrictModel):
                     "(sideways translation traded against rotation), or rest on a single near inlier that the "
                     "loose geometry absorbed; leaving each inlier out in turn exposes the latter")
 
+    # two-view check of key-places without 3D points (a same-place link, no loop factor)
+    two_view: bool = Field(True, description="check a candidate pair where either key-place has no pose or no 3D "
+                                             "points by an essential matrix (RANSAC) between their keypoints")
+    two_view_min_inliers: int = Field(100, ge=8, description="epipolar inliers a two-view same-place link needs")
+    two_view_min_inlier_ratio: float = Field(0.5, gt=0.0, le=1.0,
+                                             description="two-view inliers over the descriptor matches, at least")
+    two_view_min_cells: int = Field(5, ge=1, le=16, description="cells of a 4 x 4 image grid the two-view inliers "
+                                                                "must reach in both views")
+    two_view_threshold_px: float = Field(1.5, gt=0.0, description="two-view RANSAC inlier distance, pixels")
+
     # loop factors and consistency
     robust_kernel: Literal["huber", "cauchy"] = Field(
         "huber", description="robust noise model of loop factors (huber converges from far; cauchy rejects harder)")
@@ -77,6 +87,14 @@ def get_verifier(config: LoopClosureConfig) -> LoopVerifier:
         covariance_inflation=config.covariance_inflation, floor_sigma_rad=config.floor_sigma_rad,
         floor_sigma_m=config.floor_sigma_m, max_translation_sigma_m=config.max_translation_sigma_m,
     )
+
+
+def get_two_view_verifier(config: LoopClosureConfig) -> TwoViewVerifier | None:
+    if not config.two_view:
+        return None
+    return TwoViewVerifier(min_inliers=config.two_view_min_inliers, min_inlier_ratio=config.two_view_min_inlier_ratio,
+                           min_cells=config.two_view_min_cells, ratio=config.ratio, mutual_check=config.mutual_check,
+                           threshold_px=config.two_view_threshold_px, confidence=config.ransac_confidence)
 
 
 def get_pose_graph(config: LoopClosureConfig) -> PoseGraph | SparsePoseGraph:

@@ -5,6 +5,12 @@ frame; the query brings keypoints. A pose that explains at least `min_inliers` m
 RANSAC threshold, and that its inliers determine well enough (the translation's standard deviation,
 with any one inlier left out, at most `max_translation_sigma_m`), is a loop; its relative pose and
 covariance become the loop factor.
+
+Where a keyframe has no 3D points (mono before its initialisation, a frame without a pose),
+`TwoViewVerifier` checks the pair by two-view geometry alone: an essential matrix (calibrated
+cameras) or a fundamental matrix (without a calibration) by RANSAC, with enough inliers, a large
+enough share of the matches, spread over enough of both images. It gives no metric pose: a pair
+it accepts is the same place seen again, not a loop factor.
 """
 
 from __future__ import annotations
@@ -27,6 +33,9 @@ PNP_FAILED = "pnp_failed"
 TOO_FEW_INLIERS = "too_few_inliers"
 ILL_CONDITIONED = "ill_conditioned"
 WEAK_GEOMETRY = "weak_geometry"
+LOW_INLIER_RATIO = "low_inlier_ratio"
+NARROW_INLIERS = "narrow_inliers"
+SAME_PLACE_TWO_VIEW = "same_place_two_view"
 
 
 @dataclass
@@ -360,3 +369,88 @@ def verify_loop(query: KeyframeData, candidate: KeyframeData, calibration: Calib
                 min_inliers: int = 30, **kwargs) -> Verification:
     """Check a loop candidate; see `LoopVerifier` for the parameters."""
     return LoopVerifier(min_inliers=min_inliers, **kwargs).verify(query, candidate, calibration)
+
+
+def _occupied_cells(points: np.ndarray, width: float, height: float, grid: int) -> int:
+    """How many cells of a grid x grid division of the image hold at least one of points (M, 2)."""
+    col = np.clip((points[:, 0] * grid / width).astype(np.int64), 0, grid - 1)
+    row = np.clip((points[:, 1] * grid / height).astype(np.int64), 0, grid - 1)
+    return int(np.unique(row * grid + col).size)
+
+
+class TwoViewVerifier:
+    """Descriptor matching + an essential (or fundamental) matrix by RANSAC between two keyframes'
+    keypoints: a same-place check that needs no 3D points.
+
+    min_inliers: epipolar inliers needed; min_inlier_ratio: inliers over the (ratio-tested, mutual)
+    matches, which random matches between two different places do not reach; min_cells: the
+    inliers must fall in at least this many cells of a 4 x 4 grid in both images (a single shared
+    poster, matched on itself, does not make two rooms one place). threshold_px: RANSAC's inlier
+    distance (Sampson, pixels).
+    """
+
+    GRID = 4
+
+    def __init__(self, min_inliers: int = 100, min_inlier_ratio: float = 0.5, min_cells: int = 5,
+                 ratio: float = 0.8, mutual_check: bool = True, threshold_px: float = 1.5,
+                 confidence: float = 0.999, max_iterations: int = 2000):
+        if min_inliers < 8:
+            raise ValueError(f"min_inliers={min_inliers}: an epipolar model needs at least 8")
+        if not 0 < min_inlier_ratio <= 1:
+            raise ValueError(f"min_inlier_ratio={min_inlier_ratio}: expected 0 < ratio <= 1")
+        if not 1 <= min_cells <= self.GRID ** 2:
+            raise ValueError(f"min_cells={min_cells}: expected 1..{self.GRID ** 2}")
+        if not 0 < ratio <= 1 or threshold_px <= 0 or not 0 < confidence < 1 or max_iterations < 1:
+            raise ValueError("two-view RANSAC: expected 0 < ratio <= 1, threshold > 0, 0 < confidence < 1, "
+                             f"iterations >= 1, got {ratio}, {threshold_px}, {confidence}, {max_iterations}")
+        self.min_inliers = min_inliers
+        self.min_inlier_ratio = min_inlier_ratio
+        self.min_cells = min_cells
+        self.ratio = ratio
+        self.mutual_check = mutual_check
+        self.threshold_px = threshold_px
+        self.confidence = confidence
+        self.max_iterations = max_iterations
+
+    def verify(self, query: KeyframeData, candidate: KeyframeData, calibration: Calibration | None) -> Verification:
+        """Accepted (reason SAME_PLACE_TWO_VIEW) when the views share enough epipolar geometry; no pose.
+        calibration: the camera of both keyframes (essential matrix), or None (fundamental matrix;
+        its image size is then taken from the keypoints' extent)."""
+        if len(query) < self.min_inliers or len(candidate) < self.min_inliers:
+            return Verification(False, TOO_FEW_FEATURES, 0, 0)
+        query_idx, candidate_idx = match_descriptors(query.descriptors, candidate.descriptors, self.ratio,
+                                                     self.mutual_check)
+        n_matches = len(query_idx)
+        if n_matches < self.min_inliers:
+            return Verification(False, TOO_FEW_MATCHES, n_matches, 0)
+        pq = query.keypoints[query_idx].astype(np.float64)
+        pc = candidate.keypoints[candidate_idx].astype(np.float64)
+        if calibration is not None and calibration.distortion:
+            distortion = np.asarray(calibration.distortion, np.float64)
+            pq = cv2.undistortPoints(pq.reshape(-1, 1, 2), calibration.K, distortion, P=calibration.K).reshape(-1, 2)
+            pc = cv2.undistortPoints(pc.reshape(-1, 1, 2), calibration.K, distortion, P=calibration.K).reshape(-1, 2)
+        if calibration is not None:
+            model, mask = cv2.findEssentialMat(pc, pq, calibration.K, cv2.USAC_MAGSAC, self.confidence,
+                                               self.threshold_px, self.max_iterations)
+            model_ok = model is not None and model.shape == (3, 3)
+            width, height = calibration.width, calibration.height
+        else:
+            model, mask = cv2.findFundamentalMat(pc, pq, cv2.USAC_MAGSAC, self.threshold_px, self.confidence,
+                                                 self.max_iterations)
+            model_ok = model is not None and model.shape == (3, 3)
+            both = np.vstack([query.keypoints, candidate.keypoints])
+            width, height = float(both[:, 0].max()) + 1, float(both[:, 1].max()) + 1
+        if not model_ok or mask is None:
+            return Verification(False, TOO_FEW_INLIERS, n_matches, 0)
+        inliers = np.flatnonzero(mask.ravel())
+        n_inliers = len(inliers)
+        if n_inliers < self.min_inliers:
+            return Verification(False, TOO_FEW_INLIERS, n_matches, n_inliers)
+        if n_inliers < self.min_inlier_ratio * n_matches:
+            return Verification(False, LOW_INLIER_RATIO, n_matches, n_inliers)
+        cells = min(_occupied_cells(pq[inliers], width, height, self.GRID),
+                    _occupied_cells(pc[inliers], width, height, self.GRID))
+        if cells < self.min_cells:
+            return Verification(False, NARROW_INLIERS, n_matches, n_inliers)
+        return Verification(True, SAME_PLACE_TWO_VIEW, n_matches, n_inliers, query_inliers=query_idx[inliers],
+                            candidate_inliers=candidate_idx[inliers])

@@ -121,6 +121,20 @@ class LossConfig(StrictModel):
     prior_sigma_trans_m: float = Field(10.0, gt=0.0, description="translation sigma of that motion prior")
 
 
+class AppearanceConfig(StrictModel):
+    """Feature tracks for the frames without a pose: consecutive frames' descriptors matched and
+    checked by a fundamental matrix (`keyplaces.slam.appearance`)."""
+
+    enabled: bool = Field(True, description="track by appearance where the metric front end has no pose")
+    ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe's ratio test of the frame-to-frame matches")
+    epipolar_threshold_px: float = Field(2.0, gt=0.0, description="fundamental-matrix RANSAC inlier threshold, "
+                                                                  "pixels")
+    ransac_confidence: float = Field(0.999, gt=0.0, lt=1.0)
+    ransac_iterations: int = Field(2000, ge=1)
+    min_inliers: int = Field(15, ge=8, description="fewer epipolar inliers: the two frames share no view, and no "
+                                                   "track goes on")
+
+
 class FrontEndConfig(StrictModel):
     """The whole front end."""
 
@@ -131,3 +145,4 @@ class FrontEndConfig(StrictModel):
     bundle_adjustment: BundleAdjustmentConfig = Field(default_factory=BundleAdjustmentConfig)
     mono: MonoConfig = Field(default_factory=MonoConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
+    appearance: AppearanceConfig = Field(default_factory=AppearanceConfig)

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from keyplaces.errors import DatasetError
+from keyplaces.slam.appearance import AppearanceTracker
 from keyplaces.slam.bundle_adjustment import LocalBundleAdjuster
 from keyplaces.slam.config import FrontEndConfig
 from keyplaces.slam.covisibility import CovisibilityGraph
@@ -89,6 +90,7 @@ class FrontEnd:
         self._mono_reference: dict | None = None
         self._last_index = -1
         self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
+        self.appearance = AppearanceTracker(config.appearance, config.tracking.min_track_length)
 
     # ------------------------------------------------------------------ per frame
     def process(self, frame: Frame) -> FrameOdometry:
@@ -118,6 +120,11 @@ class FrontEnd:
         t2 = time.process_time()
         result.ended_tracks.extend(self._end_stale_tracks(frame.index))
         timing["bookkeeping"] += time.process_time() - t2
+        t3 = time.process_time()
+        # frames without a pose still give the vocabulary tracks (keyplaces.slam.appearance)
+        result.ended_tracks.extend(self.appearance.process(frame.index, features.keypoints, features.descriptors,
+                                                           result.pose_measured))
+        timing["tracking"] += time.process_time() - t3
         result.timing_s = timing
         for step, seconds in timing.items():
             self.timing_s[step] += seconds
@@ -129,7 +136,8 @@ class FrontEnd:
 
     def finish(self) -> list[FeatureTrack]:
         """End every open track and return them (those at least min_track_length long)."""
-        return self.store.end_tracks(list(self.store.active), self.config.tracking.min_track_length)
+        return (self.store.end_tracks(list(self.store.active), self.config.tracking.min_track_length)
+                + self.appearance.finish())
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Frame indices (N,) int64, poses (N, 4, 4) float64 T_w_c re-composed from the current keyframe

@@ -26,3 +26,27 @@ def sampson_errors(pa, pb, T_b_a, K):
     Fxa, Ftxb = xa @ F.T, xb @ F
     return np.abs(np.einsum("ij,ij->i", xb, Fxa)) / np.sqrt(
         Fxa[:, 0] ** 2 + Fxa[:, 1] ** 2 + Ftxb[:, 0] ** 2 + Ftxb[:, 1] ** 2)
+
+
+def revisit_linking(place_groups, areas, first_lap_end: int) -> dict:
+    """How well later laps are linked to the first: the revisiting frames (after first_lap_end, in an
+    area the first lap visited) whose place group (-1: none) is one that some first-lap frame of
+    the same area has. place_groups, areas: (N,) int per frame."""
+    import numpy as np
+
+    place_groups, areas = np.asarray(place_groups), np.asarray(areas)
+    first = np.arange(len(areas)) < first_lap_end
+    groups_of_area = {a: set(place_groups[first & (areas == a)].tolist()) - {-1} for a in np.unique(areas[first])}
+    revisiting = [f for f in range(first_lap_end, len(areas)) if areas[f] in groups_of_area]
+    linked = [f for f in revisiting if place_groups[f] in groups_of_area[areas[f]]]
+    return {"revisiting": len(revisiting), "linked": len(linked),
+            "share": len(linked) / len(revisiting) if revisiting else None}
+
+
+def link_distances_m(loops: list[dict], gt_poses) -> list[float]:
+    """Ground-truth distance (metres) between the two frames of every accepted loop or same-place
+    link of a loops.json candidate list."""
+    import numpy as np
+
+    return [float(np.linalg.norm(gt_poses[c["query_frame"]][:3, 3] - gt_poses[c["candidate_frame"]][:3, 3]))
+            for c in loops if c["accepted"] or c["same_place"]]
