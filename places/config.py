@@ -24,5 +24,9 @@ class PlacesConfig(StrictModel):
     region_width: int | None = Field(None, ge=1, description="region width in documents; None = the fold-in")
     max_noise_gap: int = Field(3, ge=0, description="noise runs up to this long inside one cluster join its class")
     min_class_frames: int | None = Field(None, ge=1, description="shorter runs are noise; None = min_pts")
+    noise_fill_frames: int = Field(
+        10, ge=0, description="a run of at most this many frames left as noise between key-places' frames takes "
+                              "their places in frame_places.csv and the segmentation (the earlier half the place "
+                              "before, the later half the place after); 0: noise stays noise")
     mode: Literal["spatial", "temporal"] = Field(
         "spatial", description="spatial: key-places along a route; temporal: exemplars of one view over time")

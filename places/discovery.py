@@ -101,6 +101,29 @@ def _class_bounds(classes: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts[keep].tolist(), stops[keep].tolist()))
 
 
+def _fill_short_noise(labels: np.ndarray, max_run: int) -> np.ndarray:
+    """labels (n,) with each run of at most max_run NOISE labels given its neighbours' labels: the
+    first half the label before it, the second half the label after it (one neighbour: its label).
+    A run with no labelled neighbour stays noise."""
+    if max_run <= 0 or labels.size == 0:
+        return labels
+    out = labels.copy()
+    starts, run_labels = _runs(labels)
+    stops = np.append(starts[1:], labels.size)
+    for start, stop, label in zip(starts.tolist(), stops.tolist(), run_labels.tolist()):
+        if label != NOISE or stop - start > max_run:
+            continue
+        before = labels[start - 1] if start > 0 else NOISE
+        after = labels[stop] if stop < labels.size else NOISE
+        if before == NOISE and after == NOISE:
+            continue
+        middle = start + (stop - start + 1) // 2 if before != NOISE and after != NOISE else (
+            stop if before != NOISE else start)
+        out[start:middle] = before
+        out[middle:stop] = after
+    return out
+
+
 def contiguous_classes(cluster_labels: np.ndarray, max_noise_gap: int, min_class_frames: int
                        ) -> np.ndarray:
     """(n,) int64 class of each frame in temporal order (0, 1, ... by first frame; -1 = noise)
@@ -148,15 +171,19 @@ class PlaceDiscovery:
 
     def __init__(self, eps: float = 0.1, min_pts: int = 5, selection_offset: int = 1,
                  region_width: int = 50, max_noise_gap: int = 3, min_class_frames: int | None = None,
-                 mode: str = "spatial", clustering: str = "hdbscan", min_cluster_size: int = 10):
+                 mode: str = "spatial", clustering: str = "hdbscan", min_cluster_size: int = 10,
+                 noise_fill_frames: int = 0):
         if mode not in ("spatial", "temporal"):
             raise ValueError(f"mode must be 'spatial' or 'temporal', got {mode!r}")
         if clustering not in ("dbscan", "hdbscan"):
             raise ValueError(f"clustering must be 'dbscan' or 'hdbscan', got {clustering!r}")
         if min_cluster_size < 2:
             raise ValueError(f"min_cluster_size must be at least 2, got {min_cluster_size}")
+        if noise_fill_frames < 0:
+            raise ValueError(f"noise_fill_frames must be at least 0, got {noise_fill_frames}")
         self.clustering = clustering
         self.min_cluster_size = min_cluster_size
+        self.noise_fill_frames = noise_fill_frames
         self.eps = eps
         self.min_pts = min_pts
         self.selection_offset = selection_offset
@@ -252,10 +279,21 @@ class PlaceDiscovery:
     def frame_labels(self, frame_ids=None) -> np.ndarray:
         """(n,) int64 key-place id of each frame (default: every frame seen, in order); -1 for a
         frame no key-place's class reached (DBSCAN noise). A frame takes the key-place whose class
-        held it at selection, else the one whose class it continued in a later window."""
-        frame_ids = np.asarray(self._seen if frame_ids is None else frame_ids, dtype=np.int64)
-        return np.array([self._selected_label.get(int(f), self._carried_label.get(int(f), NOISE))
-                         for f in frame_ids], dtype=np.int64)
+        held it at selection, else the one whose class it continued in a later window. A run of
+        at most `noise_fill_frames` noise frames in the stream takes its neighbours' key-places (the
+        earlier half the one before it, the later half the one after it; a run at either end of
+        the stream its one neighbour's): the frames between two places, where the view turns from
+        one to the next."""
+        def label(frame: int) -> int:
+            return self._selected_label.get(frame, self._carried_label.get(frame, NOISE))
+
+        seen = self._seen
+        labels = _fill_short_noise(np.array([label(f) for f in seen], dtype=np.int64), self.noise_fill_frames)
+        if frame_ids is None:
+            return labels
+        label_of = dict(zip(seen, labels.tolist()))
+        return np.array([label_of[f] if f in label_of else label(f) for f in np.asarray(frame_ids).ravel().tolist()],
+                        dtype=np.int64)
 
     def place_groups(self, eps: float | None = None, same_place=(), chain_signatures: bool = True) -> np.ndarray:
         """(n_key_places,) int64 group of each key-place: the same area on another lap (spatial), or
@@ -367,4 +405,4 @@ def make_place_discovery(config: PlacesConfig, fold_in: int) -> PlaceDiscovery:
                           region_width=config.region_width or fold_in,
                           max_noise_gap=config.max_noise_gap, min_class_frames=config.min_class_frames,
                           mode=config.mode, clustering=config.clustering,
-                          min_cluster_size=config.min_cluster_size)
+                          min_cluster_size=config.min_cluster_size, noise_fill_frames=config.noise_fill_frames)
