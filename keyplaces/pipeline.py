@@ -181,13 +181,14 @@ class Pipeline:
             "loop_closure_time": system.loop_timer.summary(),
         })
         if not self.summary["keyframes"]:
-            # Nothing downstream ran; say why here rather than leave a folder of empty results to decode.
+            # No metric map: say why here rather than leave a trajectory of guesses to decode.
             if seq.calibration.sensor.value == "mono":
                 why = (f"monocular initialisation never found {system.front_end.config.mono.init_min_parallax_px:g} "
                        "px of parallax (a camera that barely moves, or too few keypoints followed)")
             else:
                 why = "every frame had too few keypoints, or too few with depth, to start a map"
-            log.warning("%s: no keyframe in %d frames: %s", seq.name, n, why)
+            log.warning("%s: no keyframe in %d frames: %s; %d key-places from appearance alone", seq.name, n, why,
+                        self.summary["key_places"])
         if seq.gt_poses is not None or seq.gt_place_labels is not None:
             self.summary["ground_truth"] = evaluate_against_ground_truth(seq, system, odometry, optimised)
 

@@ -14,6 +14,11 @@
    pose is final then); each new key-place becomes a map entry whose representative keyframe is
    matched against earlier key-places, and verified loops become pose-graph factors.
 
+A frame without a pose (mono before its initialisation, a tracking loss) keeps its own features
+as an appearance keyframe (`appearance_keyframe_id`; the front end's appearance tracks gave the
+vocabulary its words): a key-place it represents has no pose-graph node, and loop closure links
+it to its place by two-view geometry alone.
+
 `finish()` flushes every stage; `trajectory()` gives every frame's pose from the optimised graph.
 """
 

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from keyplaces.slam.config import AppearanceConfig
+from keyplaces.state import StateArrays, pack_ragged
 from keyplaces.types import FeatureTrack
 
 
@@ -124,6 +125,47 @@ class AppearanceTracker:
         ended = self._ended(self._open.values())
         self._open = {}
         return ended
+
+    def state_arrays(self, descriptor_dtype, descriptor_size: int) -> tuple[dict[str, np.ndarray], dict]:
+        """(arrays, metadata) of the learned state: the previous frame's features and the open tracks."""
+        dim = (descriptor_size,)
+        rows, tracks = list(self._open), list(self._open.values())
+        arrays = {"open_rows": np.array(rows, np.int64), "open_ids": np.array([t.id for t in tracks], np.int64)}
+        arrays.update(pack_ragged("open_frames", [t.frames for t in tracks], np.int64))
+        arrays.update(pack_ragged("open_keypoints", [np.reshape(t.keypoints, (-1, 2)) for t in tracks], np.float32,
+                                  (2,)))
+        arrays.update(pack_ragged("open_descriptors", [np.reshape(t.descriptors, (-1, *dim)) for t in tracks],
+                                  descriptor_dtype, dim))
+        previous = self._previous
+        if previous is not None:
+            arrays["previous_keypoints"] = np.asarray(previous[1], np.float32).reshape(-1, 2)
+            arrays["previous_descriptors"] = np.asarray(previous[2], descriptor_dtype).reshape(-1, *dim)
+        meta = {"previous_frame": None if previous is None else previous[0], "next_id": self._next_id,
+                "n_frames_tracked": self.n_frames_tracked_}
+        return arrays, meta
+
+    def restore(self, arrays: StateArrays, meta: dict, descriptor_dtype, descriptor_size: int) -> None:
+        """Put the state of `state_arrays` back."""
+        dim = (descriptor_size,)
+        rows = arrays.get("open_rows", np.int64, (None,))
+        ids = arrays.get("open_ids", np.int64, (len(rows),))
+        frames = arrays.ragged("open_frames", np.int64)
+        keypoints = arrays.ragged("open_keypoints", np.float32, (2,))
+        descriptors = arrays.ragged("open_descriptors", descriptor_dtype, dim)
+        if not len(frames) == len(keypoints) == len(descriptors) == len(rows):
+            raise arrays.error("appearance track arrays disagree on the number of open tracks")
+        self._open = {}
+        for row, track_id, f, k, d in zip(rows.tolist(), ids.tolist(), frames, keypoints, descriptors):
+            if not len(f) == len(k) == len(d):
+                raise arrays.error(f"appearance track {track_id}: its observations differ in length")
+            self._open[row] = _Track(track_id, [int(i) for i in f], list(k.copy()), list(d.copy()))
+        self._previous = None
+        if meta["previous_frame"] is not None:
+            keypoints = arrays.get("previous_keypoints", np.float32, (None, 2)).copy()
+            descriptors = arrays.get("previous_descriptors", descriptor_dtype, (len(keypoints), *dim)).copy()
+            self._previous = (int(meta["previous_frame"]), keypoints, descriptors)
+        self._next_id = int(meta["next_id"])
+        self.n_frames_tracked_ = int(meta["n_frames_tracked"])
 
     def _matches(self, pa_all, da, pb_all, db) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config

@@ -102,6 +102,8 @@ def front_end_state_arrays(front_end: FrontEnd) -> tuple[dict[str, np.ndarray], 
         "last_index": fe._last_index,
         "mono_reference": None,
     }
+    appearance_arrays, meta["appearance"] = fe.appearance.state_arrays(dtype, dim)
+    arrays.update({f"appearance_{name}": value for name, value in appearance_arrays.items()})
     ref = fe._mono_reference
     if ref is not None:
         frame, features = ref["frame"], ref["features"]
@@ -214,6 +216,8 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
     fe._map_ready, fe._lost, fe._started = bool(meta["map_ready"]), bool(meta["lost"]), bool(meta["started"])
     fe._next_keyframe_id = int(meta["next_keyframe_id"])
     fe._last_index = int(meta["last_index"])
+    if meta.get("appearance") is not None:  # maps saved before appearance tracks have none
+        fe.appearance.restore(arrays.scoped("appearance_"), meta["appearance"], dtype, dim)
     fe._mono_reference = None
     mono = meta["mono_reference"]
     if mono is not None:

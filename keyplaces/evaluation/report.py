@@ -98,6 +98,8 @@ def run_summary_table(summary: dict) -> Table:
     table.add_row("frames", str(frames))
     table.add_row("keyframes", _fmt(summary.get("keyframes")))
     table.add_row("key-places", _fmt(summary.get("key_places")))
+    if summary.get("topic_windows") is not None:
+        table.add_row("topic windows", _fmt(summary["topic_windows"]))
     if summary.get("kept_percent") is not None:
         table.add_row("kept", f"{summary['kept_percent']:.2f} %")
     loops = summary.get("loops") or {}

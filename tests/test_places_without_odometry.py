@@ -1,0 +1,73 @@
+"""Places and their revisits where metric odometry is weak or absent: the synthetic office at one
+frame per second (mono and stereo, shorter than one topic window), and the real KITTI 00 mono clip."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import link_distances_m, revisit_linking, shared_path
+from keyplaces.config import load_config
+from keyplaces.datasets.registry import open_sequence
+from keyplaces.datasets.synthetic.config import SyntheticConfig
+from keyplaces.datasets.synthetic.sequence import SyntheticSequence
+from keyplaces.system import MappingSystem, build_mapping_system
+from keyplaces.types import Frame
+
+
+def run(sequence, mono: bool) -> MappingSystem:
+    """The whole online system over every frame of `sequence`, its left camera alone when mono."""
+    calibration = sequence.calibration
+    if mono:
+        calibration = dataclasses.replace(calibration, baseline_m=None)
+    system = build_mapping_system(load_config(), calibration)
+    for i in range(len(sequence)):
+        frame = sequence[i]
+        if mono:
+            frame = Frame(index=frame.index, timestamp=frame.timestamp, left=frame.left)
+        system.process(frame)
+    system.finish()
+    return system
+
+
+def synthetic_figures(world: dict, mono: bool) -> dict:
+    sequence = SyntheticSequence(SyntheticConfig(**world))
+    system = run(sequence, mono)
+    n = len(sequence)
+    groups = system.frame_place_labels(np.arange(n))
+    first_lap = n // world["laps"]
+    return {"system": system, "linking": revisit_linking(groups, sequence.area_labels, first_lap),
+            "distances": link_distances_m([c.to_json() for c in system.loops], sequence.gt_poses),
+            "first_lap_groups": len(set(groups[:first_lap].tolist()) - {-1}), "frames": n}
+
+
+@pytest.mark.slow
+def test_a_mono_camera_at_one_frame_per_second_links_its_second_lap_to_its_first():
+    """4 areas, 2 laps at 1 m/s, 1 frame/s (153 frames, less than one topic window): the metric front
+    end rarely holds (mono start, losses), so words, places and links come from appearance."""
+    figures = synthetic_figures({"areas": 4, "laps": 2, "speed_m_s": 1.0, "rate_hz": 1.0}, mono=True)
+    system = figures["system"]
+    assert system.figures()["topic_windows"] == 1  # the short sequence is clustered once, at its end
+    assert figures["first_lap_groups"] >= 4  # the first lap's areas are places of their own
+    assert figures["linking"]["share"] >= 0.9, figures["linking"]
+    assert figures["distances"] and max(figures["distances"]) <= 5.0, figures["distances"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mono", [True, False], ids=["mono", "stereo"])
+def test_the_five_area_office_at_one_frame_per_second(mono):
+    """Issue 22's figure: the 5-area world (configs/office-5areas.yaml) at 1 frame/s, 230 frames."""
+    figures = synthetic_figures({"areas": 5, "laps": 3, "speed_m_s": 1.0, "rate_hz": 1.0}, mono=mono)
+    assert figures["first_lap_groups"] >= 5
+    assert figures["linking"]["share"] >= 0.9, figures["linking"]
+    assert figures["distances"] and max(figures["distances"]) <= 5.0, figures["distances"]
+
+
+@pytest.mark.slow
+def test_the_kitti_00_mono_clip_forms_places_and_links_nothing_far_apart():
+    sequence = open_sequence(shared_path("kitti", "sequences", "00"))
+    assert sequence.calibration.baseline_m is None and sequence.gt_poses is not None
+    system = run(sequence, mono=False)
+    assert len(system.keyplaces_) >= 2
+    distances = link_distances_m([c.to_json() for c in system.loops], sequence.gt_poses)
+    assert all(d <= 10.0 for d in distances), distances
