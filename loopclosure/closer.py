@@ -243,7 +243,8 @@ class LoopCloser:
     def _has_points(self, keyframe: KeyframeData) -> bool:
         """Enough 3D points for the metric check (`LoopVerifier.min_inliers`)."""
         points = keyframe.points_c
-        return int(np.count_nonzero(np.isfinite(points).all(axis=1) & (points[:, 2] > 0))) >= self.verifier.min_inliers
+        usable = np.isfinite(points).all(axis=1) & (points[:, 2] > 0)
+        return int(np.count_nonzero(usable)) >= self.verifier.min_inliers
 
     def _link_by_two_view(self, candidate: LoopCandidate, entry: KeyPlaceEntry, other: KeyPlaceEntry) -> None:
         check = self.two_view.verify(entry.keyframe, other.keyframe, self.calibration)
