@@ -25,7 +25,7 @@ from keyplaces.types import Calibration
 
 logger = logging.getLogger(__name__)
 
-# Why a candidate was rejected (Verification.reason); "accepted" otherwise.
+# Why a candidate was rejected (Verification.reason), a fixed category; "accepted" otherwise.
 ACCEPTED = "accepted"
 TOO_FEW_FEATURES = "too_few_features"
 TOO_FEW_MATCHES = "too_few_matches"
@@ -36,6 +36,10 @@ WEAK_GEOMETRY = "weak_geometry"
 LOW_INLIER_RATIO = "low_inlier_ratio"
 NARROW_INLIERS = "narrow_inliers"
 SAME_PLACE_TWO_VIEW = "same_place_two_view"
+# ... and why the loop closer turned away a verified pose (LoopCandidate.reason; the figure is its own field)
+NOT_A_GRAPH_NODE = "not_a_graph_node"
+INCONSISTENT_WITH_GRAPH = "inconsistent_with_graph"        # LoopCandidate.chi2 over the innovation gate
+REMOVED_AFTER_OPTIMISATION = "removed_after_optimisation"  # LoopCandidate.residual_chi2 over its gate
 
 
 @dataclass
