@@ -14,6 +14,11 @@
    pose is final then); each new key-place becomes a map entry whose representative keyframe is
    matched against earlier key-places, and verified loops become pose-graph factors.
 
+A frame without a pose (mono before its initialisation, a tracking loss) keeps its own features
+as an appearance keyframe (`appearance_keyframe_id`; the front end's appearance tracks gave the
+vocabulary its words): a key-place it represents has no pose-graph node, and loop closure links
+it to its place by two-view geometry alone.
+
 `finish()` flushes every stage; `trajectory()` gives every frame's pose from the optimised graph.
 """
 
@@ -44,6 +49,12 @@ from keyplaces.vocab import OnlineVocabulary, build_vocabulary
 log = logging.getLogger(__name__)
 
 STAGES = ("frontend", "vocabulary", "topics", "places", "loopclosure")
+
+
+def appearance_keyframe_id(frame_index: int) -> int:
+    """The id under which a frame without a pose keeps its features: negative, so that it is never a
+    front-end keyframe id nor a pose-graph node."""
+    return -1 - frame_index
 
 
 @dataclass
@@ -127,6 +138,8 @@ class MappingSystem:
         self.state.frame_status[odometry.index] = odometry.status
         if odometry.is_keyframe:
             self._remember_keyframe(odometry)
+        elif not odometry.pose_measured:
+            self._remember_appearance_keyframe(odometry)
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(odometry.ended_tracks)
             indexed_by = self.vocabulary.version  # an update the frame triggers maps its bag by Γ
@@ -167,6 +180,13 @@ class MappingSystem:
         record = self.front_end.keyframe(kf_id)
         self._keyframe_data[kf_id] = KeyframeData(record.keypoints, record.descriptors, record.points_c,
                                                   frame_id=odometry.index)
+
+    def _remember_appearance_keyframe(self, odometry: FrameOdometry) -> None:
+        """A frame without a pose keeps its own features, with no 3D points, under its appearance
+        keyframe id: should it represent a key-place, loop closure checks it by two-view geometry."""
+        no_points = np.full((len(odometry.keypoints), 3), np.nan, np.float32)
+        self._keyframe_data[appearance_keyframe_id(odometry.index)] = KeyframeData(
+            odometry.keypoints, odometry.descriptors, no_points, frame_id=odometry.index)
 
     def _apply_vocabulary_update(self, update: VocabularyUpdate) -> None:
         with self.timer.stage("topics"):
@@ -275,9 +295,15 @@ class MappingSystem:
         in_graph.append(kf_id)
 
     def _add_keyplace(self, keyplace: KeyPlace) -> None:
-        kf_id = self.state.frame_keyframe.get(keyplace.representative_id)
         record = KeyPlaceRecord(keyplace, None)
         self.keyplaces_.append(record)
+        appearance_id = appearance_keyframe_id(keyplace.representative_id)
+        if appearance_id in self._keyframe_data:
+            # no pose: no pose-graph node, but a map entry that two-view checks can link to its place
+            record.note = "representative frame has no pose: linked to places by two-view geometry only"
+            self._query_and_store(keyplace, appearance_id)
+            return
+        kf_id = self.state.frame_keyframe.get(keyplace.representative_id)
         if kf_id is None or kf_id not in self._keyframe_data:
             record.note = "representative frame has no keyframe with features"
             return
@@ -291,11 +317,15 @@ class MappingSystem:
                     record.note = str(exc)
                     return
         record.node_id = kf_id
+        with self.loop_timer.stage("graph_update"):
+            self.graph.update()
+        self._query_and_store(keyplace, kf_id)
+
+    def _query_and_store(self, keyplace: KeyPlace, kf_id: int) -> None:
+        """Match the key-place's keyframe `kf_id` against the map's earlier key-places, then store it."""
         keyframe = self._keyframe_data[kf_id]
         bag = sp.csr_matrix(self.vocabulary.bag_of_words(keyframe.descriptors), dtype=np.float64)
         entry = KeyPlaceEntry(keyplace.id, kf_id, keyplace.representative_id, keyframe, bag)
-        with self.loop_timer.stage("graph_update"):
-            self.graph.update()
         with self.loop_timer.stage("keyplace_query_and_check"):
             self.loop_closer.close(entry, self.graph)
 

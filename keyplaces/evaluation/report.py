@@ -125,6 +125,8 @@ def run_summary_table(summary: dict) -> Table:
     table.add_row("key-places", _fmt(summary.get("key_places")))
     if summary.get("no_key_place_reason"):
         table.add_row("  why none", Text(summary["no_key_place_reason"], justify="left"))
+    if summary.get("topic_windows") is not None:
+        table.add_row("topic windows", _fmt(summary["topic_windows"]))
     if summary.get("kept_percent") is not None:
         table.add_row("kept", f"{summary['kept_percent']:.2f} %")
     loops = summary.get("loops") or {}
