@@ -3,7 +3,9 @@
 A job is one sequence under one run configuration: it runs `Pipeline`, evaluates the folder
 (`keyplaces.evaluation.results_folder`) and returns flat rows of figures, one per configuration
 it answers for (a post-processing baseline such as fixed-interval keyframes is computed from
-the run it derives from, inside the same job). Jobs run in this process (jobs=1), in local
+the run it derives from, inside the same job). Every run keeps its frames' bags
+(`frame_words.npz`) for the map-compression columns (`keyplaces compression`: key-places against
+fixed-length segments of the same count and aggregation). Jobs run in this process (jobs=1), in local
 processes (`concurrent.futures.ProcessPoolExecutor`), or as Ray tasks when given a Ray address
 (the optional extra `ray`; "local" starts a local Ray instance). On a Ray cluster every node
 needs keyplaces installed and the output folder on storage they share.
@@ -55,8 +57,9 @@ CONFIGURATIONS: dict[str, BenchConfiguration] = {c.name: c for c in (
 COLUMNS = ("sequence", "configuration", "available", "frames", "key_places", "kept_percent", "coverage_percent",
            "places_covered", "places", "visits_covered", "visits", "ari", "nmi", "homogeneity", "completeness",
            "ari_in_view", "loops_accepted", "loops_rejected", "loop_precision", "loop_recall", "revisit_precision",
-           "revisit_recall", "pr_average_precision", "ate_odometry_m", "ate_optimised_m", "kitti_t_err_percent",
-           "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
+           "revisit_recall", "pr_average_precision", "compression_ap_keyplaces", "compression_ap_segments",
+           "compression_r100p_keyplaces", "compression_r100p_segments", "ate_odometry_m", "ate_optimised_m",
+           "kitti_t_err_percent", "map_memory_bytes", "vocabulary_words", "ms_per_frame", "wall_time_s", "note", "results")
 TIMING_COLUMNS = frozenset({"ms_per_frame", "wall_time_s"})
 
 
@@ -243,6 +246,22 @@ def run_figures(report: dict | None, summary: dict) -> dict:
     return out
 
 
+def compression_columns(results_dir: Path) -> dict:
+    """AP and recall at 100 % precision of the key-place and the segment maps (`keyplaces compression`,
+    which writes compression.json into the folder); None where the run has no revisits or key-places."""
+    from keyplaces.evaluation.compression_folder import evaluate_compression
+    from keyplaces.evaluation.errors import EvaluationError
+
+    try:
+        maps = evaluate_compression(results_dir)["maps"]
+    except EvaluationError as exc:
+        log.warning("bench: no map-compression figures for %s: %s", results_dir, exc)
+        maps = {}
+    return {f"compression_{figure}_{column}": (maps.get(name) or {}).get(key)
+            for figure, key in (("ap", "average_precision"), ("r100p", "max_recall_at_100_precision"))
+            for column, name in (("keyplaces", "key-places"), ("segments", "segments"))}
+
+
 def segmentation_columns(scores: dict | None, in_view: dict | None) -> dict:
     """The bench's segmentation columns from segmentation_scores' dicts (None: not measured)."""
     scores = scores or {}
@@ -288,17 +307,19 @@ def _run_job(job: dict) -> list[dict]:
     out_dir = Path(job["out_dir"])
     label = sequence_label(sequence)
     log.info("bench: %s under %s -> %s", label, configuration.name, out_dir)
-    pipeline = Pipeline(Path(SYNTHETIC if synthetic else sequence), out_dir, config, progress=False)
+    pipeline = Pipeline(Path(SYNTHETIC if synthetic else sequence), out_dir, config, progress=False,
+                        keep_descriptors=True)
     summary = pipeline.run().summary
     evaluation = EvaluationConfig()
     try:
         report, note = evaluate_results_folder(out_dir, config=evaluation), ""
     except EvaluationError as exc:
         report, note = None, f"not evaluated: {exc}"
+    compression = compression_columns(out_dir)
     seq = pipeline.sequence
     n = len(seq)
     ours = np.array([k["representative_frame"] for k in read_keyplaces(out_dir) or []], dtype=np.int64)
-    shared = run_figures(report, summary)
+    shared = {**run_figures(report, summary), **compression}
     rows = []
     for name in job["answers"]:
         row = {"sequence": label, "configuration": name, "available": True, "note": note, "results": str(out_dir),
@@ -306,7 +327,7 @@ def _run_job(job: dict) -> list[dict]:
         if name == "fixed-interval":
             selected = fixed_interval_frames(n, len(ours))
             for key in ("loops_accepted", "loops_rejected", "loop_precision", "loop_recall", "revisit_precision",
-                        "revisit_recall", "pr_average_precision", "ate_optimised_m"):
+                        "revisit_recall", "pr_average_precision", "ate_optimised_m", *compression):
                 row[key] = None  # the baseline only selects frames; no loop closure runs over them
             row["note"] = (note + "; " if note else "") + "selection metrics only, from the frames of ours"
             row.update(segmentation_columns(None, None))
@@ -405,7 +426,8 @@ def run_bench(sequences: list[str], configuration_names: list[str], out_dir: str
 
 
 SPREAD_COLUMNS = ("kept_percent", "visits_covered", "ari", "nmi", "homogeneity", "completeness", "ari_in_view",
-                  "loop_precision", "loop_recall", "ate_optimised_m")
+                  "loop_precision", "loop_recall", "compression_ap_keyplaces", "compression_ap_segments",
+                  "compression_r100p_keyplaces", "compression_r100p_segments", "ate_optimised_m")
 
 
 def over_world_seeds(rows: list[dict]) -> list[dict]:
@@ -470,7 +492,9 @@ def bench_table(rows: list[dict]):
                ("visits_covered", "visits"),
                ("ari", "ARI"), ("nmi", "NMI"), ("ari_in_view", "ARI view"), ("loops_accepted", "loops acc"), ("loop_precision", "loop prec"),
                ("loop_recall", "loop rec"),
-               ("pr_average_precision", "PR AP"), ("ate_optimised_m", "ATE opt m"),
+               ("pr_average_precision", "PR AP"), ("compression_ap_keyplaces", "AP kp"),
+               ("compression_ap_segments", "AP seg"), ("compression_r100p_keyplaces", "R100P kp"),
+               ("compression_r100p_segments", "R100P seg"), ("ate_optimised_m", "ATE opt m"),
                ("ate_odometry_m", "ATE odo m"), ("map_memory_bytes", "map MB"), ("ms_per_frame", "ms/frame")]
     for key, header in headers:
         table.add_column(header, justify="left" if key in ("sequence", "configuration") else "right")

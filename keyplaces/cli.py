@@ -136,6 +136,9 @@ def run(
         "--checkpoint-every", min=1, help="write OUT/map.kpmap (atomically) every N frames and after the last")] = None,
     resume: Annotated[Optional[Path], typer.Option(
         "--resume", help="continue the run saved in this map file (its config) with the frames after its last")] = None,
+    keep_descriptors: Annotated[bool, typer.Option(
+        "--keep-descriptors", help="keep every frame's descriptors and write their bags to OUT/frame_words.npz "
+        "for `keyplaces compression` (memory grows with the frames)")] = False,
 ) -> None:
     """Run keyplaces on a sequence and write a results folder."""
     from keyplaces.config import load_config
@@ -161,7 +164,8 @@ def run(
 
     live_view = LiveView(enabled=live is not None, sink=live or "spawn")
     result = Pipeline(data if data is not None else Path("synthetic"), out, cfg, progress=progress,
-                      live_view=live_view, checkpoint_every=checkpoint_every, resume=resume).run()
+                      live_view=live_view, checkpoint_every=checkpoint_every, resume=resume,
+                      keep_descriptors=keep_descriptors).run()
     if timestamped:
         link_latest(result.out_dir)
     if not quiet_mode["on"]:
@@ -372,6 +376,68 @@ def config_command(
         print(documented_default_config(), end="")
     else:
         raise typer.BadParameter("give --dump (the defaults) or --config FILE (a file resolved over them)")
+
+
+# ---------------------------------------------------------------------------- compression
+
+
+@app.command()
+@user_errors
+def compression(
+    results: Annotated[Path, typer.Argument(help="results folder of `keyplaces run --keep-descriptors`")],
+    gt: Annotated[Optional[Path], typer.Option("--gt", help="ground-truth trajectory (KITTI, TUM or EuRoC); default: "
+                                               "the folder's groundtruth.*, else the run's sequence")] = None,
+    loops_gt: Annotated[Optional[Path], typer.Option(
+        "--loops-gt", help="labelled loops instead of poses: a .npy (N, N) matrix or (M, 2) pairs, or a text file "
+        "of `i j` frame pairs, one a line")] = None,
+    distance_m: Annotated[Optional[float], typer.Option(
+        "--distance-m", help="a revisit: ground-truth cameras within this distance (default 5 m)")] = None,
+    angle_deg: Annotated[Optional[float], typer.Option(
+        "--angle-deg", help="... and optical axes within this angle (default 45 deg)")] = None,
+    min_gap: Annotated[int, typer.Option("--min-gap", help="a query claims entries at least this many frames "
+                                         "older")] = 100,
+) -> None:
+    """Map compression (the paper's Fig. 3): place recognition with all frames, keyframes, key-places,
+    fixed-interval frames and fixed-length segments; writes compression.json and compression.png."""
+    from keyplaces.evaluation.compression_folder import FIGURE_NAME, JSON_NAME, evaluate_compression
+
+    report = evaluate_compression(results, gt, loops_gt, distance_m, angle_deg, min_gap)
+    if not quiet_mode["on"]:
+        (console if console.is_terminal else Console(width=160)).print(_compression_table(report))
+    for note in [report["note"], *report["map_notes"]]:
+        if note:
+            console.print(f"[bold yellow]note:[/] {note}", highlight=False)
+    versus = report.get("key_places_vs_segments")
+    if versus:
+        at_entry = report.get("key_places_vs_segments_at_entry") or {}
+        console.print(f"key-places minus segments of the same count and length: AP "
+                      f"{versus['average_precision_difference']:+.3f}, recall at 100 % precision "
+                      f"{versus['recall_at_100_precision_difference']:+.3f}; judged at the entry frame: AP "
+                      f"{at_entry.get('average_precision_difference', float('nan')):+.3f}", highlight=False)
+    written = [JSON_NAME] + ([FIGURE_NAME] if (results / FIGURE_NAME).exists() and report["positives"] else [])
+    console.print(f"written {', '.join(str(results / name) for name in written)}")
+
+
+def _compression_table(report: dict) -> Table:
+    truth = report["truth"]
+    what = (f"within {truth['max_distance_m']:g} m and {truth['max_angle_deg']:g} deg" if truth["kind"] == "poses"
+            else f"{truth['pairs']} labelled pairs")
+    table = Table(title=f"map compression: {report['queries']} queries, {report['positives']} revisit a place "
+                        f"({what}, >= {report['min_gap_frames']} frames earlier)")
+    for header in ("map", "entries", "member frames", "AP", "R@100P", "bags MB", "loop data MB", "total MB",
+                   "x all frames", "ms/query"):
+        table.add_column(header, justify="left" if header == "map" else "right")
+
+    def fmt(value, spec):
+        return "-" if value is None else format(value, spec)
+
+    for name, row in report["maps"].items():
+        size = row["bytes"]
+        table.add_row(name, str(row["entries"]), str(row["member_frames"]), fmt(row.get("average_precision"), ".3f"),
+                      fmt(row.get("max_recall_at_100_precision"), ".3f"), f"{size['bags'] / 1e6:.2f}",
+                      f"{size['loop_closure'] / 1e6:.2f}", f"{size['total'] / 1e6:.2f}",
+                      fmt(row.get("bytes_vs_all_frames"), ".4f"), fmt(row.get("query_ms"), ".3f"))
+    return table
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ import numpy as np
 
 import keyplaces
 from keyplaces.config import KeyplacesConfig, dump_config
-from keyplaces.errors import StateFileError
+from keyplaces.errors import ConfigError, StateFileError
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import contact_sheet as place_contact_sheet
 from keyplaces.evaluation import (
@@ -26,6 +26,7 @@ from keyplaces.evaluation import (
     visits_with_selection,
 )
 from keyplaces.evaluation.config import EvaluationConfig
+from keyplaces.evaluation.frame_words import FILE_NAME as FRAME_WORDS_FILE, write_frame_words
 from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
 from keyplaces.liveview import LiveView
@@ -54,10 +55,16 @@ class RunResult:
 class Pipeline:
     def __init__(self, data: str | Path, out_dir: str | Path, config: KeyplacesConfig,
                  progress: bool = True, live_view: LiveView | None = None, checkpoint_every: int | None = None,
-                 resume: str | Path | None = None):
+                 resume: str | Path | None = None, keep_descriptors: bool = False):
         """checkpoint_every: write out_dir/map.kpmap (atomically) every this many frames and after the
         last frame (before the stages are flushed). resume: a map file to continue from: the frames
-        after its last one are processed (config: pass the map's own, see keyplaces.map_state)."""
+        after its last one are processed (config: pass the map's own, see keyplaces.map_state).
+        keep_descriptors: keep every frame's descriptors during the run and write their bags in the
+        final vocabulary to out_dir/frame_words.npz (`keyplaces compression` reads it)."""
+        if keep_descriptors and resume is not None:
+            raise ConfigError(f"--keep-descriptors with --resume {resume}: the map file does not hold the "
+                              "descriptors of the frames before it; run the whole sequence with --keep-descriptors")
+        self.keep_descriptors = keep_descriptors
         self.data = data
         self.checkpoint_every = checkpoint_every
         self.resume = None if resume is None else Path(resume)
@@ -97,7 +104,7 @@ class Pipeline:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)
         else:
-            self.system = build_mapping_system(self.config, seq.calibration)
+            self.system = build_mapping_system(self.config, seq.calibration, self.keep_descriptors)
         first = self.system.last_frame + 1
         for frame in self._frames(seq, first):
             odometry = self.system.process(frame)
@@ -165,6 +172,8 @@ class Pipeline:
         self._write_frame_places(out / "frame_places.csv")
         self._write_map(out / "map.ply")
         self._write_figures()
+        if self.keep_descriptors:
+            write_frame_words(out / FRAME_WORDS_FILE, system.frame_words(n, seq.timestamps))
         self.summary.update({
             "keyplaces_version": keyplaces.__version__,
             "python": platform.python_version(),

@@ -2,7 +2,8 @@
 
 Figures are drawn with matplotlib (Agg) and embedded as base64 PNGs beside the run's own
 `topics.png` and `keyplaces.png`: the trajectory (ground truth, odometry, optimised, key-places,
-accepted loop edges), place recognition precision-recall, time per stage, and the paper's
+accepted loop edges), place recognition precision-recall, map compression (`compression.json`,
+when `keyplaces compression` has run on the folder), time per stage, and the paper's
 Tables I (sparsity) and II (computation times) with this run's numbers beside the paper's.
 """
 
@@ -244,6 +245,29 @@ def times_table(summary: dict, config: dict, name: str) -> str:
     return html_table(["", "initial (s)", "window update (s)"], rows, {len(rows) - 1}) + note
 
 
+def compression_section(results_dir: Path) -> str:
+    """The map-compression figure and table of `keyplaces compression` (compression.json), or what to run."""
+    from keyplaces.evaluation.compression_folder import FIGURE_NAME, JSON_NAME
+
+    report = read_json_file(results_dir / JSON_NAME)
+    if not report:
+        return ('<p class="note">no compression.json: run `keyplaces compression` on this folder (it needs a run '
+                'with `--keep-descriptors`)</p>')
+    rows = [[name, row["entries"], row["member_frames"], row.get("average_precision"),
+             row.get("max_recall_at_100_precision"), row["bytes"]["total"] / 1e6, row.get("bytes_vs_all_frames"),
+             row.get("query_ms")] for name, row in report.get("maps", {}).items()]
+    figure = results_dir / FIGURE_NAME
+    parts = [f'<p class="note">{html.escape(report["note"])}</p>' if report.get("note") else "",
+             html_image(figure.read_bytes(), "map compression", "") if figure.exists() and report.get("positives")
+             else "",
+             html_table(["map", "entries", "member frames", "AP", "recall at 100 % precision", "MB", "x all frames",
+                         "ms / query"], rows, {i for i, r in enumerate(rows) if r[0] == "key-places"}),
+             f'<p class="note">{report.get("queries")} queries, {report.get("positives")} revisit a place; '
+             "segments: as many runs of consecutive frames as key-places, as long as they are on average, "
+             "with the same summed bags.</p>"]
+    return "".join(parts)
+
+
 def summary_rows(summary: dict, evaluation: dict | None) -> list[list]:
     truth = summary.get("ground_truth") or {}
     loops = summary.get("loops") or {}
@@ -323,6 +347,7 @@ def build_report(results_dir: str | Path, out_path: str | Path | None = None, gt
         if alignment else "",
         "<h2>Place recognition</h2>",
         html_image(precision_recall_figure(place_recognition), "precision-recall", pr_note),
+        "<h2>Map compression (the paper's Fig. 3)</h2>", compression_section(results_dir),
         "<h2>Topic evolution over sliding windows (the paper's Fig. 2)</h2>",
         embedded("topics.png", "no topics.png: the run completed no full topic window"),
         "<h2>Key-places (the paper's Figs. 4-6)</h2>",

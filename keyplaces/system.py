@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from keyplaces.config import KeyplacesConfig
+from keyplaces.evaluation.frame_words import FrameWords
 from keyplaces.loopclosure.closer import KeyPlaceEntry, LoopCandidate, LoopCloser, get_loop_closer
 from keyplaces.loopclosure.config import get_pose_graph
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph
@@ -40,6 +41,7 @@ from keyplaces.timing import StageTimer
 from keyplaces.topics import IncrementalPLSI, make_topic_model
 from keyplaces.types import Calibration, Frame, VocabularyUpdate
 from keyplaces.vocab import OnlineVocabulary, build_vocabulary
+from keyplaces.vocab.bow import stack_bags
 
 log = logging.getLogger(__name__)
 
@@ -74,13 +76,15 @@ class MappingSystem:
     (the bundle-adjustment window, after which its pose relative to its neighbour is final).
     fallback_covariance: (6, 6) covariance of a keyframe link the front end gave none for.
     snapshot_windows: how many consecutive windows (from the first full one) are kept for the
-    figure of topic evolution.
+    figure of topic evolution. keep_frame_descriptors: keep every frame's descriptors (and the bytes
+    it would take as a map entry) for `frame_words()`, the map-compression evaluation's input; off,
+    the system keeps descriptors only while the topic model needs them.
     """
 
     def __init__(self, calibration: Calibration, front_end: FrontEnd, vocabulary: OnlineVocabulary,
                  topic_model: IncrementalPLSI, discovery: PlaceDiscovery, loop_closer: LoopCloser,
                  graph: PoseGraph | SparsePoseGraph, graph_lag_keyframes: int, fallback_covariance: np.ndarray,
-                 snapshot_windows: int = 4):
+                 snapshot_windows: int = 4, keep_frame_descriptors: bool = False):
         self.calibration = calibration
         self.front_end = front_end
         self.vocabulary = vocabulary
@@ -102,6 +106,9 @@ class MappingSystem:
         self._keyframe_data: dict[int, KeyframeData] = {}
         # frame id -> (descriptors, vocabulary version that indexed them) of the topic model's queued documents
         self._queued_descriptors: dict[int, tuple[np.ndarray, int]] = {}
+        self.keep_frame_descriptors = keep_frame_descriptors
+        self._kept_descriptors: dict[int, np.ndarray] = {}
+        self._kept_entry_bytes: dict[int, int] = {}
         self._finished = False
         self.config: KeyplacesConfig | None = None  # set by build_mapping_system; saved with the map
 
@@ -124,6 +131,10 @@ class MappingSystem:
         self.state.frame_status[odometry.index] = odometry.status
         if odometry.is_keyframe:
             self._remember_keyframe(odometry)
+        if self.keep_frame_descriptors:
+            self._kept_descriptors[odometry.index] = np.array(odometry.descriptors, copy=True)
+            self._kept_entry_bytes[odometry.index] = (odometry.keypoints.nbytes + odometry.descriptors.nbytes
+                                                      + odometry.points_c.nbytes)
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(odometry.ended_tracks)
             indexed_by = self.vocabulary.version  # an update the frame triggers maps its bag by Γ
@@ -356,6 +367,27 @@ class MappingSystem:
     def _same_place_pairs(self) -> list[tuple[int, int]]:
         return [(c.query_keyplace, c.candidate_keyplace) for c in self.loops if c.same_place]
 
+    def frame_words(self, n_frames: int, timestamps: np.ndarray) -> FrameWords:
+        """What the map-compression evaluation needs of frames 0..n_frames-1 (keep_frame_descriptors):
+        every frame's bag in the current (final) vocabulary, the loop-closure bytes each frame would
+        take as a map entry, the keyframes, and the key-places in the map with their members."""
+        if not self.keep_frame_descriptors:
+            raise RuntimeError("frame_words() needs a system built with keep_frame_descriptors=True")
+        empty = sp.csr_matrix((1, self.vocabulary.n_words))
+        bags = [self.vocabulary.bag_of_words(self._kept_descriptors[i]) if i in self._kept_descriptors else empty
+                for i in range(n_frames)]
+        entries = {e.keyplace_id: e for e in self.loop_closer.map.entries}
+        in_map = [r.keyplace for r in self.keyplaces_ if r.node_id is not None and r.keyplace.id in entries]
+        return FrameWords(
+            timestamps=np.asarray(timestamps, dtype=np.float64),
+            counts=stack_bags(bags, self.vocabulary.n_words),
+            entry_bytes=np.array([self._kept_entry_bytes.get(i, 0) for i in range(n_frames)], dtype=np.int64),
+            keyframe_frames=np.array(sorted(self.state.keyframe_frame.values()), dtype=np.int64),
+            keyplace_ids=np.array([k.id for k in in_map], dtype=np.int64),
+            keyplace_frames=np.array([k.representative_id for k in in_map], dtype=np.int64),
+            keyplace_members=[np.asarray(k.member_ids, dtype=np.int64) for k in in_map],
+            keyplace_entry_bytes=np.array([entries[k.id].keyframe.nbytes for k in in_map], dtype=np.int64))
+
     def map_memory_bytes(self) -> int:
         return self.loop_closer.map.memory_bytes()
 
@@ -380,7 +412,8 @@ class MappingSystem:
         }
 
 
-def build_mapping_system(config: KeyplacesConfig, calibration: Calibration) -> MappingSystem:
+def build_mapping_system(config: KeyplacesConfig, calibration: Calibration,
+                         keep_frame_descriptors: bool = False) -> MappingSystem:
     """The MappingSystem of a configuration: each stage from its own config section."""
     front_end = build_front_end(config.frontend, calibration, config.seed)
     descriptor_kind = "sift" if config.frontend.features.kind == "sift" else "orb"
@@ -392,6 +425,6 @@ def build_mapping_system(config: KeyplacesConfig, calibration: Calibration) -> M
     lag = config.frontend.bundle_adjustment.window
     fallback = np.diag(np.square(config.loopclosure.odometry_fallback_sigmas))
     system = MappingSystem(calibration, front_end, vocabulary, topic_model, discovery, loop_closer, graph, lag,
-                           fallback)
+                           fallback, keep_frame_descriptors=keep_frame_descriptors)
     system.config = config
     return system
