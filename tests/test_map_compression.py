@@ -188,6 +188,11 @@ def test_discovered_places_beat_segments_that_cut_across_places_when_judged_at_t
     assert rows["segments"]["max_recall_at_100_precision"] < 0.9
     assert rows["segments@entry"]["average_precision"] < rows["key-places@rep"]["average_precision"] - 0.1
     assert report["key_places_vs_segments_at_entry"]["average_precision_difference"] > 0.1
+    false_claims = rows["segments@entry"]["strongest_false_claims"]
+    assert false_claims and all(place[c["query_frame"]] != place[c["entry_frame"]] for c in false_claims)
+    assert [c["score"] for c in false_claims] == sorted((c["score"] for c in false_claims), reverse=True)
+    # the key-places' only wrong claims are the first lap's queries, which share no word with any entry
+    assert all(c["score"] == 0.0 and c["query_frame"] < lap for c in rows["key-places"]["strongest_false_claims"])
 
 
 def test_pose_and_pair_ground_truth_agree_and_bytes_shrink_with_the_map():

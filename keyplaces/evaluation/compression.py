@@ -317,7 +317,10 @@ def compare_maps(maps: list[PlaceMap], frame_counts: sp.csr_matrix, truth: PoseT
     positives = int(revisiting_queries(truth, query, min_gap_frames).sum())
     out: dict = {"frames": int(n), "queries": int(len(query)), "positives": positives,
                  "min_gap_frames": int(min_gap_frames), "truth": truth.to_dict(), "note": None, "maps": {}}
-    if positives == 0:
+    if len(query) == 0:
+        out["note"] = (f"no revisits: no frame with ground truth comes {min_gap_frames} frames (--min-gap) after "
+                       f"the first of the run's {n}, so there is no query and no precision-recall to draw")
+    elif positives == 0:
         out["note"] = (f"no revisits: none of the {len(query)} query frames has a frame of its place at least "
                        f"{min_gap_frames} frames earlier, so there is no precision-recall to draw")
     elif positives < FEW_REVISITS:
@@ -337,11 +340,23 @@ def compare_maps(maps: list[PlaceMap], frame_counts: sp.csr_matrix, truth: PoseT
             recognition = recognise(place_map, query_counts, query, truth, min_gap_frames)
             pr = recognition_pr(recognition, positives)
             row.update(reachable_queries=int(recognition.reachable.sum()),
-                       query_ms=1e3 * recognition.scoring_s / max(len(query), 1), **pr.to_dict())
+                       query_ms=1e3 * recognition.scoring_s / max(len(query), 1),
+                       strongest_false_claims=strongest_false_claims(recognition, place_map), **pr.to_dict())
         out["maps"][place_map.name] = row
     out["key_places_vs_segments"] = _versus(out["maps"], "key-places", "segments")
     out["key_places_vs_segments_at_entry"] = _versus(out["maps"], "key-places@rep", "segments@entry")
     return out
+
+
+def strongest_false_claims(recognition: Recognition, place_map: PlaceMap, count: int = 5) -> list[dict]:
+    """The `count` wrong claims with the highest scores (what ends the recall at 100 % precision):
+    query frame, the claimed entry's frame and first and last member, score."""
+    wrong = np.flatnonzero((recognition.entry >= 0) & ~recognition.correct)
+    wrong = wrong[np.argsort(-recognition.score[wrong], kind="stable")[:count]]
+    return [{"query_frame": int(recognition.query[i]), "entry_frame": int(place_map.frames[recognition.entry[i]]),
+             "entry_members": [int(place_map.members[recognition.entry[i]].min()),
+                               int(place_map.members[recognition.entry[i]].max())],
+             "score": float(recognition.score[i])} for i in wrong]
 
 
 def _versus(rows: dict, ours: str, baseline: str) -> dict | None:
