@@ -138,3 +138,21 @@ def test_frame_words_of_a_run_hold_every_frame_in_the_final_vocabulary(tmp_path)
     with pytest.raises(Exception, match="--keep-descriptors with --resume"):
         Pipeline("synthetic", tmp_path / "r", config, resume=tmp_path / "x.kpmap", keep_descriptors=True)
     assert sp.issparse(words.counts)
+
+
+def test_report_shows_the_compression_figure_and_table(tmp_path):
+    from test_report import decoded_images, parse
+
+    from keyplaces.report import build_report
+
+    planted_folder(tmp_path / "run")
+    (tmp_path / "run" / "summary.json").write_text('{"frames": 240}\n')
+    assert "no compression.json" in build_report(tmp_path / "run").read_text()
+    evaluate_compression(tmp_path / "run", min_gap_frames=40)
+    page = parse(build_report(tmp_path / "run"))
+    assert "map compression" in {alt for alt, _ in decoded_images(page)}
+    table = next(t for t in page.tables if t and t[0][0] == "all frames")
+    rows = {row[0]: row[1:] for row in table}
+    assert list(rows) == ["all frames", "keyframes", "key-places", "key-places@rep", "fixed interval", "segments",
+                          "segments@entry"]
+    assert rows["key-places"][0] == str(len(PLACE_LENGTHS))
