@@ -156,3 +156,16 @@ def test_report_shows_the_compression_figure_and_table(tmp_path):
     assert list(rows) == ["all frames", "keyframes", "key-places", "key-places@rep", "fixed interval", "segments",
                           "segments@entry"]
     assert rows["key-places"][0] == str(len(PLACE_LENGTHS))
+
+
+def test_bench_columns_are_the_key_place_and_segment_maps_figures(tmp_path):
+    from keyplaces.bench import COLUMNS, compression_columns
+
+    planted_folder(tmp_path / "run")
+    columns = compression_columns(tmp_path / "run")
+    assert set(columns) <= set(COLUMNS) and len(columns) == 4
+    maps = json.loads((tmp_path / "run" / "compression.json").read_text())["maps"]
+    assert columns["compression_ap_keyplaces"] == maps["key-places"]["average_precision"]
+    assert columns["compression_r100p_segments"] == maps["segments"]["max_recall_at_100_precision"]
+    planted_folder(tmp_path / "plain", with_words=False)
+    assert set(compression_columns(tmp_path / "plain").values()) == {None}

@@ -2,7 +2,9 @@
 metric, revisit ground truth and precision-recall, place segmentation scores, sparsity.
 
 Everything here takes arrays and does no file I/O, except `results_folder`, which reads a
-results folder through keyplaces.trajectory_io and writes `eval.json`.
+results folder through keyplaces.trajectory_io and writes `eval.json`, `frame_words` (the file a
+run keeps for the map-compression evaluation) and `compression_folder`, which writes
+`compression.json` and `compression.png`.
 """
 
 from keyplaces.evaluation.alignment import Alignment, AlignmentKind, align_trajectory, umeyama
