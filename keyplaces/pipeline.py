@@ -15,7 +15,7 @@ import numpy as np
 
 import keyplaces
 from keyplaces.config import KeyplacesConfig, dump_config
-from keyplaces.errors import StateFileError
+from keyplaces.errors import ConfigError, StateFileError
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import contact_sheet as place_contact_sheet
 from keyplaces.evaluation import (
@@ -26,6 +26,7 @@ from keyplaces.evaluation import (
     visits_with_selection,
 )
 from keyplaces.evaluation.config import EvaluationConfig
+from keyplaces.evaluation.frame_words import FILE_NAME as FRAME_WORDS_FILE, write_frame_words
 from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
 from keyplaces.map_state import (check_resume_data, data_source, image_digest, read_map_header,
@@ -58,7 +59,8 @@ class RunResult:
 class Pipeline:
     def __init__(self, data: str | Path, out_dir: str | Path, config: KeyplacesConfig,
                  progress: bool = True, live_view: LiveView | None = None, checkpoint_every: int | None = None,
-                 resume: str | Path | None = None, overwrite: bool = False):
+                 resume: str | Path | None = None, overwrite: bool = False,
+                 keep_descriptors: bool = False):
         """checkpoint_every: write map.kpmap (atomically) every this many frames and after the
         last frame (before the stages are flushed). resume: a map file to continue from: the frames
         after its last one are processed (config: pass the map's own, see keyplaces.map_state).
@@ -66,7 +68,14 @@ class Pipeline:
         An out_dir that holds an earlier run's files (`keyplaces.results.RUN_FILES`) is refused unless
         `overwrite`, or unless `resume` is that folder's own map.kpmap (the run going on). Then the
         new run is written into a folder inside it (`.incoming-*`) and replaces the earlier run's
-        files only when it has succeeded: a run that fails leaves the earlier results as they were."""
+        files only when it has succeeded: a run that fails leaves the earlier results as they were.
+
+        keep_descriptors: keep every frame's descriptors during the run and write their bags in the
+        final vocabulary to frame_words.npz (`keyplaces compression` reads it)."""
+        if keep_descriptors and resume is not None:
+            raise ConfigError(f"--keep-descriptors with --resume {resume}: the map file does not hold the "
+                              "descriptors of the frames before it; run the whole sequence with --keep-descriptors")
+        self.keep_descriptors = keep_descriptors
         self.data = data
         self.checkpoint_every = checkpoint_every
         self.resume = None if resume is None else Path(resume)
@@ -126,7 +135,7 @@ class Pipeline:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)
         else:
-            self.system = build_mapping_system(self.config, seq.calibration)
+            self.system = build_mapping_system(self.config, seq.calibration, self.keep_descriptors)
         first = self.system.last_frame + 1
         frame = None
         for frame in self._frames(seq, first):
@@ -202,6 +211,8 @@ class Pipeline:
         self._write_frame_places(out / "frame_places.csv")
         self._write_map(out / "map.ply")
         self._write_figures()
+        if self.keep_descriptors:
+            write_frame_words(out / FRAME_WORDS_FILE, system.frame_words(n, seq.timestamps))
         self.summary.update({
             "keyplaces_version": keyplaces.__version__,
             "python": platform.python_version(),

@@ -86,7 +86,8 @@ def write_trajectories(out_dir: Path, stem: str, timestamps: np.ndarray, poses: 
 RUN_FILES = ("config.yaml", "summary.json", "trajectory.kitti", "trajectory.tum", "trajectory_odometry.kitti",
              "trajectory_odometry.tum", "groundtruth.kitti", "groundtruth.tum", "keyplaces.json",
              "frame_places.csv", "loops.json", "graph.g2o", "map.ply", "keyplaces.png", "places_gt.png",
-             "topics.png", "map.kpmap", "eval.json", "report.html")
+             "topics.png", "map.kpmap", "eval.json", "report.html", "frame_words.npz", "compression.json",
+             "compression.png")
 STAGING_PREFIX = ".incoming-"
 CHECKPOINT_NAME = "map.kpmap"  # the checkpoint a run writes with `keyplaces run --checkpoint-every N`
 
