@@ -43,7 +43,7 @@ def write_state(path: str | Path, header: dict, arrays: dict[str, np.ndarray]) -
             raise TypeError(f"state array {name!r} has dtype object; only plain arrays are saved")
         payload[name] = value
     buffer = io.BytesIO()
-    np.savez(buffer, allow_pickle=False, **payload)
+    np.savez(buffer, **payload)
     return atomic_write_bytes(path, buffer.getvalue())
 
 

@@ -92,7 +92,7 @@ def write_frame_words(path: str | Path, words: FrameWords) -> Path:
         "keyplace_entry_bytes": np.asarray(words.keyplace_entry_bytes, dtype=np.int64),
     }
     buffer = io.BytesIO()
-    np.savez(buffer, allow_pickle=False, **arrays)
+    np.savez(buffer, **arrays)
     return atomic_write_bytes(path, buffer.getvalue())
 
 
