@@ -10,7 +10,9 @@ new tracks, words, seconds), words / leaves / memory / match rate over time, and
 world the place recognition (revisit: camera within 2 m and 30
 degrees of a frame at least 100 frames earlier; keyplaces.evaluation) of OVV against a static
 k-means vocabulary of the same size trained on another synthetic world (seed 1) and on the real clips
-(KITTI 00, 06, EuRoC), and OVV with the merge-only Γ and with every frame re-quantised by its final words.
+(KITTI 00, 06, EuRoC), and OVV with the merge-only Γ, with each frame quantised when its topic-model batch
+completes and then carried by Γ (as MappingSystem's documents are), and with every frame re-quantised by its
+final words.
 """
 
 from __future__ import annotations
@@ -33,10 +35,20 @@ from keyplaces.evaluation import pr_from_similarity, revisit_ground_truth  # noq
 from keyplaces.slam import build_front_end  # noqa: E402
 from keyplaces.slam.config import FrontEndConfig  # noqa: E402
 from keyplaces.slam.features import build_feature_extractor  # noqa: E402
+from keyplaces.topics.config import TopicsConfig  # noqa: E402
 from keyplaces.vocab import KMeansVocabulary, VocabularyConfig, build_vocabulary  # noqa: E402
 from keyplaces.vocab.bow import document_frequencies, idf_weights, map_through, stack_bags, tfidf  # noqa: E402
 
 KITTI_06 = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "06"
+
+
+def fold_in_batches(n_frames: int) -> list[int]:
+    """The frame after which each of the topic model's document batches completes: its initial batch,
+    then every fold-in (TopicsConfig's defaults), the rest at the end of the stream."""
+    topics = TopicsConfig()
+    first = topics.initial_size or topics.window
+    ends = list(range(first, n_frames + 1, topics.fold_in)) if n_frames >= first else []
+    return [end - 1 for end in ends] + ([n_frames - 1] if not ends or ends[-1] != n_frames else [])
 
 
 def run_ovv(sequence, seed: int = 0) -> dict:
@@ -44,11 +56,15 @@ def run_ovv(sequence, seed: int = 0) -> dict:
 
     A second OVV with the merge-only Γ (gamma_transitions=False) indexes the same frames: its
     vocabulary evolves identically (Γ changes no word), only the old bags are mapped differently.
+    Its bags are also taken as MappingSystem holds its documents: each frame's descriptors wait in
+    the topic model's queue and are quantised when their batch completes (`fold_in_batches`), and
+    only then carried through Γ.
     """
     front = build_front_end(FrontEndConfig(), sequence.calibration, seed)
     vocab = build_vocabulary(VocabularyConfig(gamma_transitions=True), "orb", seed)
     merges_only = build_vocabulary(VocabularyConfig(gamma_transitions=False), "orb", seed)
     merge_updates, merge_bags, merge_update_cpu = {}, [], []
+    batch_ends, queued, queued_bags = set(fold_in_batches(len(sequence))), [], {}
     updates, bags, descriptors, update_log = {}, [], [], []
     index_ms, index_cpu_ms, n_features, words, leaves, memory, poses = [], [], [], [], [], [], []
     front_s = 0.0
@@ -81,6 +97,11 @@ def run_ovv(sequence, seed: int = 0) -> dict:
             merge_update_cpu.append(time.process_time() - c0)
             merge_updates[merges_only.version] = merges_only.last_update_
         descriptors.append(odometry.descriptors)
+        queued.append(len(descriptors) - 1)
+        if len(descriptors) - 1 in batch_ends:
+            for i in queued:
+                queued_bags[i] = (merges_only.bag_of_words(descriptors[i]), merges_only.version)
+            queued = []
         words.append(vocab.n_words)
         leaves.append(vocab.n_leaves)
         memory.append(vocab.memory_bytes())
@@ -89,9 +110,12 @@ def run_ovv(sequence, seed: int = 0) -> dict:
     mapped = [map_through(bag, [updates[v] for v in range(version + 1, final + 1)]) for bag, version in bags]
     merge_mapped = [map_through(bag, [merge_updates[v] for v in range(version + 1, merges_only.version + 1)])
                     for bag, version in merge_bags]
+    queued_mapped = [map_through(bag, [merge_updates[v] for v in range(version + 1, merges_only.version + 1)])
+                     for bag, version in (queued_bags[i] for i in range(len(descriptors)))]
     return {
         "vocab": vocab, "bags": stack_bags(mapped, vocab.n_words), "descriptors": descriptors,
         "merge_only_bags": stack_bags(merge_mapped, merges_only.n_words),
+        "queued_bags": stack_bags(queued_mapped, merges_only.n_words),
         "index_ms": np.array(index_ms), "index_cpu_ms": np.array(index_cpu_ms), "n_features": np.array(n_features),
         "updates": update_log, "merge_only_update_cpu": np.array(merge_update_cpu), "words": np.array(words),
         "leaves": np.array(leaves), "memory": np.array(memory),
@@ -265,7 +289,9 @@ def main() -> None:
         revisits = revisit_ground_truth(run["poses"], max_distance_m=2.0, max_angle_deg=30.0, min_gap_frames=100)
         if revisits.has_revisit().any():
             results = [("OVV, Γ with the moved shares", place_recognition(run["bags"], revisits)),
-                       ("OVV, merge-only Γ", place_recognition(run["merge_only_bags"], revisits))]
+                       ("OVV, merge-only Γ", place_recognition(run["merge_only_bags"], revisits)),
+                       ("OVV, quantised at fold-in (the system's queue), merge-only Γ",
+                        place_recognition(run["queued_bags"], revisits))]
             final_vocab = run["vocab"]
             requantised = stack_bags([final_vocab.bag_of_words(d) for d in run["descriptors"]], final_vocab.n_words)
             results.append(("OVV final words, all re-quantised", place_recognition(requantised, revisits)))
