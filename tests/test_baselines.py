@@ -14,6 +14,8 @@ from keyplaces.topics.lda import SlidingWindowLDA
 from keyplaces.types import VocabularyUpdate
 from keyplaces.vocab import KMeansVocabulary, OnlineVocabulary
 
+pytestmark = pytest.mark.slow  # a whole system run in the module's fixture
+
 TINY_WORLD = {
     "dataset": {"format": "synthetic"},
     "synthetic": {"width": 160, "height": 120, "frames": 80},

@@ -110,6 +110,7 @@ def test_bench_figures_are_the_same_from_local_processes_and_from_ray(tmp_path):
     assert comparable(remote) == comparable(local)
 
 
+@pytest.mark.slow
 def test_bench_command_rejects_unknown_sequences_and_configurations(tmp_path):
     import subprocess
     import sys

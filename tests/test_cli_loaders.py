@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from test_cli import assert_user_error, keyplaces
 from test_euroc import SENSOR_YAML, make_euroc
 from test_folder_video import make_folder, make_video
@@ -19,6 +21,7 @@ def test_info_on_each_format(tmp_path):
     assert proc.returncode == 0 and "rgbd" in proc.stdout and "5000" in proc.stdout
 
 
+@pytest.mark.slow
 def test_calib_flag_for_folder_and_video(tmp_path):
     folder = make_folder(tmp_path / "frames", n=4, calib=None)
     calib = tmp_path / "cam.yaml"
@@ -44,6 +47,7 @@ def test_calib_flag_rejected_by_loaders_with_their_own(tmp_path):
                       "euroc loader has no option 'bogus'", "mono")
 
 
+@pytest.mark.slow
 def test_bad_input_exit_status(tmp_path):
     bad_yaml = SENSOR_YAML.format(x=0.0, w=80, h=60).replace("intrinsics: [100.0, 100.0, 40.0, 30.0]\n", "")
     assert_user_error(keyplaces("info", make_euroc(tmp_path / "e", sensor0=bad_yaml)),

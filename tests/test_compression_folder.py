@@ -89,6 +89,7 @@ def test_loop_ground_truth_files_as_pairs_or_a_matrix(tmp_path):
         read_loop_ground_truth(tmp_path / "wrong.npy", 2 * lap)
 
 
+@pytest.mark.slow
 def test_compression_command_prints_the_table_and_names_what_a_run_without_frame_words_lacks(tmp_path):
     planted_folder(tmp_path / "run")
     proc = keyplaces("compression", tmp_path / "run", "--min-gap", 40)

@@ -101,6 +101,7 @@ def keyplaces(*args):
     return subprocess.run([sys.executable, "-m", "keyplaces", *map(str, args)], capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_eval_command_prints_the_table_and_reports_user_errors(tmp_path):
     n = 40
     times = 0.1 * np.arange(n)

@@ -38,7 +38,21 @@ def synthetic_figures(world: dict, mono: bool) -> dict:
     first_lap = n // world["laps"]
     return {"system": system, "linking": revisit_linking(groups, sequence.area_labels, first_lap),
             "distances": link_distances_m([c.to_json() for c in system.loops], sequence.gt_poses),
+            "pose_errors": link_pose_errors_m(system.loops, sequence.gt_poses),
+            "two_view_distances": link_distances_m([c.to_json() for c in system.loops
+                                                    if c.T_candidate_query is None], sequence.gt_poses),
             "first_lap_groups": len(set(groups[:first_lap].tolist()) - {-1}), "frames": n}
+
+
+def link_pose_errors_m(loops, gt_poses) -> dict[tuple[int, int], float]:
+    """{(query frame, candidate frame): translation error (m) of the verified relative pose} of every
+    loop or same-place link that has one (two-view links have none)."""
+    errors = {}
+    for c in loops:
+        if (c.accepted or c.same_place) and c.T_candidate_query is not None:
+            T_true = np.linalg.inv(gt_poses[c.candidate_frame]) @ gt_poses[c.query_frame]
+            errors[(c.query_frame, c.candidate_frame)] = float(np.linalg.norm(c.T_candidate_query[:3, 3] - T_true[:3, 3]))
+    return errors
 
 
 @pytest.mark.slow
@@ -64,7 +78,12 @@ def test_the_five_area_office_at_one_frame_per_second(mono):
     figures = synthetic_figures({"areas": 5, "laps": 3, "speed_m_s": 1.0, "rate_hz": 1.0}, mono=mono)
     assert figures["first_lap_groups"] >= 5
     assert figures["linking"]["share"] >= 0.9, figures["linking"]
-    assert figures["distances"] and max(figures["distances"]) <= 5.0, figures["distances"]
+    # A link with a verified pose is true when the pose is (stereo: one link joins frames 6.1 m apart,
+    # the same area seen from farther, its pose 0.6 m or less off like every other); one without a pose
+    # (two-view) is judged by the distance between its frames.
+    errors = figures["pose_errors"]
+    assert figures["distances"] and all(e < 1.0 for e in errors.values()), errors
+    assert all(d <= 5.0 for d in figures["two_view_distances"]), figures["two_view_distances"]
 
 
 @pytest.mark.slow

@@ -189,6 +189,7 @@ def test_same_seed_same_trajectory(kitti06):
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
+@pytest.mark.slow
 def test_kitti00_mono_starts_early_with_a_covariance_and_tracks_up_to_scale():
     from keyplaces.datasets import open_sequence
 

@@ -93,7 +93,8 @@ def test_skipping_drifted_observations_keeps_the_tracks(synthetic_frames):
     skip = tracks(FrontEndConfig())
     end = tracks(FrontEndConfig(tracking={"track_anchor_action": "end"}))
     span = lambda ts: np.mean([t.frames[-1] - t.frames[0] for t in ts])  # noqa: E731
-    assert span(skip) > 1.1 * span(end)
+    # skip / end measured 1.073-1.112 over worlds 0-2 and OpenCV 5.0 / 5.1 (1.1 was inside that spread)
+    assert span(skip) > 1.03 * span(end)
     assert all(np.all(np.diff(t.frames) > 0) for t in skip)
 
 

@@ -11,6 +11,8 @@ from keyplaces.datasets.synthetic.config import SyntheticConfig
 from keyplaces.datasets.synthetic.sequence import SyntheticSequence
 from keyplaces.pipeline import Pipeline
 
+pytestmark = pytest.mark.slow  # a whole system run in the module's fixture
+
 SMALL_WORLD = {
     "synthetic": {"width": 320, "height": 240, "areas": 4, "laps": 2, "speed_m_s": 2.5},
     "topics": {"window": 100, "fold_in": 20},
