@@ -14,16 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from keyplaces.errors import DatasetError
 from keyplaces.evaluation.association import associate_by_timestamp
 from keyplaces.evaluation.compression import PairTruth, PoseTruth, compare_maps, run_maps
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.evaluation.errors import EvaluationError
 from keyplaces.evaluation.frame_words import FILE_NAME as FRAME_WORDS_FILE, FrameWords, read_frame_words
-from keyplaces.evaluation.results_folder import (ground_truth_in_folder, ground_truth_of_run, read_json_file,
-                                                 read_yaml_file)
+from keyplaces.evaluation.results_folder import ground_truth_for_run, read_json_file, read_yaml_file
 from keyplaces.results import atomic_write_bytes, write_json
-from keyplaces.trajectory_io import read_trajectory
 
 log = logging.getLogger(__name__)
 
@@ -78,19 +75,12 @@ def read_loop_ground_truth(path: str | Path, n_frames: int) -> PairTruth:
 def frame_ground_truth_poses(results_dir: Path, words: FrameWords, gt_path: Path | None,
                              max_time_diff_s: float) -> tuple[np.ndarray, str]:
     """((N, 4, 4) float64 ground-truth T_w_c of each frame, NaN where none; its source)."""
-    if gt_path is not None:
-        try:
-            gt_times, gt_poses = read_trajectory(gt_path)
-        except DatasetError as exc:
-            raise EvaluationError(f"ground truth: {exc}") from None
-        source = str(gt_path)
-    elif (in_folder := ground_truth_in_folder(results_dir)) is not None:
-        gt_times, gt_poses, gt_file = in_folder
-        source = str(gt_file)
-    else:
-        summary = read_json_file(results_dir / "summary.json")
-        gt_times, gt_poses, source = ground_truth_of_run(summary, read_yaml_file(results_dir / "config.yaml"),
-                                                         results_dir)
+    summary = read_json_file(results_dir / "summary.json")
+    resolved = ground_truth_for_run(results_dir, gt_path, summary, read_yaml_file(results_dir / "config.yaml"))
+    if resolved is None:
+        raise EvaluationError(f"{results_dir}: the run's sequence has no ground-truth poses; "
+                              "pass them with --gt FILE, or loop pairs with --loops-gt FILE")
+    gt_times, gt_poses, source = resolved
     n = words.n_frames
     poses = np.full((n, 4, 4), np.nan)
     if gt_times is None:  # a KITTI file: one line per frame

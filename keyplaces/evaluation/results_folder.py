@@ -261,6 +261,23 @@ def check_coverage(association: dict, summary: dict, estimate: Path, gt_source: 
     log.warning("%s; scored anyway (--allow-partial)", message)
 
 
+def ground_truth_for_run(results_dir: Path, gt_path: str | Path | None, summary: dict, run_config: dict,
+                         calibration: str | Path | None = None) -> tuple[np.ndarray | None, np.ndarray, str] | None:
+    """(timestamps (M,) or None for a KITTI file, poses (M, 4, 4), source) of a run's ground truth:
+    `gt_path` when given, else the folder's own groundtruth file, else the run's sequence; None when
+    there is none."""
+    if gt_path is not None:
+        try:
+            gt_times, gt_poses = read_trajectory(gt_path)
+        except DatasetError as exc:
+            raise EvaluationError(f"ground truth: {exc}") from None
+        return gt_times, gt_poses, str(gt_path)
+    if (in_folder := ground_truth_in_folder(results_dir)) is not None:
+        gt_times, gt_poses, gt_file = in_folder
+        return gt_times, gt_poses, str(gt_file)
+    return ground_truth_of_run(summary, run_config, results_dir, calibration)
+
+
 def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None = None,
                             config: EvaluationConfig | None = None, write: bool = True,
                             calibration: str | Path | None = None) -> dict:
@@ -274,21 +291,12 @@ def evaluate_results_folder(results_dir: str | Path, gt_path: str | Path | None 
         raise EvaluationError(f"{results_dir}: not a results folder")
     summary = read_json_file(results_dir / "summary.json")
     run_config = read_yaml_file(results_dir / "config.yaml")
-    if gt_path is not None:
-        try:
-            gt_times, gt_poses = read_trajectory(gt_path)
-        except DatasetError as exc:
-            raise EvaluationError(f"ground truth: {exc}") from None
-        gt_source = str(gt_path)
-    elif (in_folder := ground_truth_in_folder(results_dir)) is not None:
-        gt_times, gt_poses, gt_file = in_folder
-        gt_source = str(gt_file)
-    elif (of_run := ground_truth_of_run(summary, run_config, results_dir, calibration)) is not None:
-        gt_times, gt_poses, gt_source = of_run
-    else:
+    resolved = ground_truth_for_run(results_dir, gt_path, summary, run_config, calibration)
+    if resolved is None:
         source = (summary.get("sequence") or {}).get("source")
         return _without_ground_truth(results_dir, summary, config, write,
                                      f"the sequence {source} has no ground-truth poses; pass them with --gt FILE")
+    gt_times, gt_poses, gt_source = resolved
     sensor = (summary.get("sequence") or {}).get("sensor")
     alignment = resolve_alignment(config.alignment, sensor)
     out = {"results": str(results_dir), "ground_truth": gt_source, "sensor": sensor,
