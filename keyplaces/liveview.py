@@ -46,8 +46,6 @@ class LiveView:
         self._rejected: list[np.ndarray] = []
         self._frame_poses: dict[int, np.ndarray] = {}
         self._keyplace_poses: dict[int, np.ndarray] = {}
-        self._n_keyplaces = 0
-        self._n_loops = 0
         self._rec = None
         self._rr = None
         if enabled:
@@ -55,36 +53,37 @@ class LiveView:
 
     # ------------------------------------------------------------------ the pipeline's hook
 
-    def after_frame(self, frame, odometry, system) -> None:
+    def after_frame(self, frame, result, calibration) -> None:
         """Log what `MappingSystem.process(frame)` just did: the image and its keypoints, the camera
-        pose, the key-places and loop candidates that appeared since the last call.
+        pose, the key-places and loop checks the frame result brings.
 
-        frame: keyplaces.types.Frame; odometry: the FrameOdometry process() returned;
-        system: the MappingSystem (read only: keyplaces_, loops, calibration).
+        frame: keyplaces.types.Frame; result: the keyplaces.system.FrameResult process() returned;
+        calibration: the sequence's keyplaces.types.Calibration.
         """
         if not self.enabled:
             return
-        calib = system.calibration
-        K = np.array([[calib.fx, 0.0, calib.cx], [0.0, calib.fy, calib.cy], [0.0, 0.0, 1.0]])
+        odometry = result.odometry
+        K = np.array([[calibration.fx, 0.0, calibration.cx], [0.0, calibration.fy, calibration.cy], [0.0, 0.0, 1.0]])
         self.log_frame(frame.index, frame.timestamp, frame.left, odometry.keypoints)
-        self.log_pose(frame.index, frame.timestamp, odometry.T_w_c, K, (calib.width, calib.height))
+        self.log_pose(frame.index, frame.timestamp, odometry.T_w_c, K, (calibration.width, calibration.height))
         self._frame_poses[frame.index] = np.asarray(odometry.T_w_c, dtype=np.float64)
-        self.log_new_results(system)
+        self.log_mapped(result.mapped)
 
-    def log_new_results(self, system) -> None:
-        """Key-places and loop candidates of `system` not logged yet (also after `finish()`)."""
+    def log_mapped(self, mapped) -> None:
+        """The key-places and loop checks of the mapped frames (keyplaces.system.MappedFrame; also
+        what `finish()` returns)."""
         if not self.enabled:
             return
-        for record in system.keyplaces_[self._n_keyplaces:]:
-            pose = self._frame_poses.get(record.keyplace.representative_id)
-            if pose is not None:
-                self.log_keyplace(record.keyplace.id, record.keyplace.representative_id, pose)
-        self._n_keyplaces = len(system.keyplaces_)
-        for loop in system.loops[self._n_loops:]:
-            a, b = self._keyplace_poses.get(loop.query_keyplace), self._keyplace_poses.get(loop.candidate_keyplace)
-            if a is not None and b is not None:
-                self.log_loop(loop.query_keyplace, loop.candidate_keyplace, a, b, loop.accepted)
-        self._n_loops = len(system.loops)
+        for frame in mapped:
+            for record in frame.keyplaces:
+                pose = self._frame_poses.get(record.keyplace.representative_id)
+                if pose is not None:
+                    self.log_keyplace(record.keyplace.id, record.keyplace.representative_id, pose)
+            for loop in frame.loops:
+                a = self._keyplace_poses.get(loop.query_keyplace)
+                b = self._keyplace_poses.get(loop.candidate_keyplace)
+                if a is not None and b is not None:
+                    self.log_loop(loop.query_keyplace, loop.candidate_keyplace, a, b, loop.accepted)
 
     # ------------------------------------------------------------------ per frame
 

@@ -24,6 +24,7 @@ import numpy as np
 
 import keyplaces
 from keyplaces.config import config_from_dict
+from keyplaces.documents import DocumentQueue
 from keyplaces.errors import ConfigError, KeyplacesError, StateFileError
 from keyplaces.loopclosure.persistence import (DESCRIPTOR_DTYPES, keyframe_data_from_state, keyframe_data_state_arrays,
                                                loop_closer_state_arrays, pack_descriptors, pose_graph_state_arrays,
@@ -104,7 +105,7 @@ def mapping_system_state(system, source: dict | None = None) -> tuple[dict, dict
         "window_keyframes": np.array(list(system._keyframe_data), np.int64),
         "keyframe_data_aliases": np.array(aliases, np.int64),
     }))
-    arrays.update(prefixed("system/", _queued_descriptor_arrays(system._queued_descriptors)))
+    arrays.update(prefixed("system/", _queued_descriptor_arrays(system.documents.descriptors)))
     for i, snap in enumerate(system.snapshots_):
         arrays.update(prefixed(f"system/snapshot{i}_", {"doc_ids": snap.doc_ids, "p_z_d": snap.p_z_d,
                                                         "classes": snap.classes}))
@@ -115,8 +116,8 @@ def mapping_system_state(system, source: dict | None = None) -> tuple[dict, dict
                       for s in system.snapshots_],
         "vocabulary_updates": system.vocabulary_updates_,
         "place_windows": system.place_windows_,
-        "n_topic_updates": system._n_topic_updates,
-        "finished": system._finished,
+        "n_topic_updates": len(system.topic_model.updates_) if system.topic_model.is_fitted else 0,
+        "finished": system.finished,
         "graph_lag_keyframes": system.graph_lag_keyframes,
         "snapshot_windows": system.snapshot_windows,
     }
@@ -275,15 +276,18 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
         if kf not in records or kf not in table:
             raise arrays.error(f"keyframe data {kf} is said to share the front end's keyframe, which is missing")
         record = records[kf]
-        table[kf] = KeyframeData(record.keypoints, record.descriptors, record.points_c, frame_id=table[kf].frame_id)
+        # the points are the system's own copy: the front end changes its own in place (monocular)
+        table[kf] = KeyframeData(record.keypoints, record.descriptors, record.points_c.copy(),
+                                 frame_id=table[kf].frame_id)
     restore_loop_closer(system.loop_closer, arrays.scoped("loopclosure/"), stages["loopclosure"], table)
     window = sys_arrays.get("window_keyframes", np.int64, (None,)).tolist()
     if not set(window) <= table.keys():
         raise arrays.error("keyframe data of the topic window is missing")
     system._keyframe_data = {kf: table[kf] for kf in window}
 
-    system._queued_descriptors = _queued_descriptors_from_state(sys_arrays)
-    if set(system._queued_descriptors) != set(system.topic_model.pending_doc_ids.tolist()):
+    system.documents = DocumentQueue(system.topic_model, system.vocabulary, system.timer,
+                                     _queued_descriptors_from_state(sys_arrays))
+    if set(system.documents.descriptors) != set(system.topic_model.pending_doc_ids.tolist()):
         raise arrays.error("the descriptors of the topic model's queued documents do not match its queue")
 
     frames = sys_arrays.get("frame", np.int64, (None,))
@@ -318,14 +322,13 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
     system.fallback_links_ = list(meta["fallback_links"])
     system.vocabulary_updates_ = [dict(u) for u in meta["vocabulary_updates"]]
     system.place_windows_ = [dict(w) for w in meta.get("place_windows", [])]
-    system._n_topic_updates = int(meta["n_topic_updates"])
     system._finished = bool(meta["finished"])
     system.graph_lag_keyframes = int(meta["graph_lag_keyframes"])
     system.snapshot_windows = int(meta["snapshot_windows"])
 
 
 def _queued_descriptor_arrays(queued: dict[int, tuple[np.ndarray, int]]) -> dict[str, np.ndarray]:
-    """Arrays of MappingSystem._queued_descriptors: frame id -> (descriptors, vocabulary version)."""
+    """Arrays of DocumentQueue.descriptors: frame id -> (descriptors, vocabulary version)."""
     arrays = {"queued_frame": np.array(list(queued), np.int64),
               "queued_version": np.array([v for _, v in queued.values()], np.int64)}
     arrays.update(pack_descriptors("queued_descriptors", [d for d, _ in queued.values()], "queued documents"))

@@ -131,25 +131,27 @@ class Pipeline:
         seq = self.sequence
         if self.resume is not None:
             self.system = MappingSystem.load(self.resume)
-            if self.system._finished:
+            if self.system.finished:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)
         else:
             self.system = build_mapping_system(self.config, seq.calibration, self.keep_descriptors)
-        first = self.system.last_frame + 1
+        self._feed(seq)
+        self.live_view.close()
+        for name, stats in self.system.timer.samples_s.items():
+            self.timer.samples_s[name].extend(stats)
+
+    def _feed(self, seq: Sequence) -> None:
+        """Every frame after the system's last through it, checkpoints on the way, then its finish."""
         frame = None
-        for frame in self._frames(seq, first):
-            odometry = self.system.process(frame)
-            self.live_view.after_frame(frame, odometry, self.system)
+        for frame in self._frames(seq, self.system.last_frame + 1):
+            result = self.system.process(frame)
+            self.live_view.after_frame(frame, result, seq.calibration)
             if self.checkpoint_every and (frame.index + 1) % self.checkpoint_every == 0:
                 self._checkpoint(frame)
         if self.checkpoint_every:
             self._checkpoint(frame if frame is not None else seq[self.system.last_frame])
-        self.system.finish()
-        self.live_view.log_new_results(self.system)
-        self.live_view.close()
-        for name, stats in self.system.timer.samples_s.items():
-            self.timer.samples_s[name].extend(stats)
+        self.live_view.log_mapped(self.system.finish())
 
     def _checkpoint(self, last: Frame) -> None:
         """Save the map after frame `last` (the last one processed), with the data it came from."""
@@ -238,15 +240,15 @@ class Pipeline:
 
     def _no_keyplace_reason(self) -> str:
         """Why the run selected no key-place, from what the stages return (see `no_keyplace_reason`)."""
-        system, seq = self.system, self.sequence
+        seq, config = self.sequence, self.config
         if seq.calibration.sensor.value == "mono":
             no_keyframe = (f"monocular initialisation never found "
-                           f"{system.front_end.config.mono.init_min_parallax_px:g} px of parallax "
+                           f"{config.frontend.mono.init_min_parallax_px:g} px of parallax "
                            "(a camera that barely moves, or too few keypoints followed)")
         else:
             no_keyframe = "every frame had too few keypoints, or too few with depth, to start a map"
-        return no_keyplace_reason(len(seq), len(system.front_end.keyframes), system.place_windows_,
-                                  self.config.topics.window, system.discovery.clustering, no_keyframe)
+        return no_keyplace_reason(len(seq), self.summary["keyframes"], self.system.place_windows_,
+                                  config.topics.window, config.places.clustering, no_keyframe)
 
     def _measured(self, measured: np.ndarray, n: int) -> np.ndarray:
         out = np.zeros(n, dtype=bool)
@@ -281,16 +283,11 @@ class Pipeline:
 
     def _write_map(self, path: Path) -> None:
         """The key-places' landmarks in the world frame, coloured by key-place."""
-        poses = self.system.keyframe_poses()
         clouds, colours = [], []
         palette = np.random.default_rng(0).uniform(0.2, 1.0, size=(max(len(self.system.keyplaces_), 1), 3))
-        for entry in self.system.loop_closer.map.entries:
-            if entry.node_id not in poses:
-                continue
-            points = entry.keyframe.points_c[np.isfinite(entry.keyframe.points_c).all(axis=1)].astype(np.float64)
-            T = poses[entry.node_id]
-            clouds.append(points @ T[:3, :3].T + T[:3, 3])
-            colours.append(np.tile(palette[entry.keyplace_id % len(palette)], (len(points), 1)))
+        for keyplace_id, points_w in self.system.map_points():
+            clouds.append(points_w)
+            colours.append(np.tile(palette[keyplace_id % len(palette)], (len(points_w), 1)))
         if clouds:
             write_point_cloud(path, np.vstack(clouds), np.vstack(colours))
 
@@ -333,10 +330,9 @@ def warm_up_kernels(config: KeyplacesConfig) -> None:
     for i in range(n_docs):
         n_words = 40 + i  # new words arrive as a vocabulary grows
         bag = sp.csr_matrix(rng.poisson(0.5, size=(1, n_words)).astype(np.float64))
-        done = len(model.updates_) if model.is_fitted else 0
-        model.partial_fit(bag, [i])
-        if model.is_fitted and len(model.updates_) > done:
-            discovery.update(model.p_z_d_, model.doc_ids_, model.window_start_, counts=model.X_)
+        window = model.partial_fit(bag, [i])
+        if window is not None:
+            discovery.update(window.p_z_d, window.doc_ids, window.window_start, counts=window.counts)
     discovery.finish()
 
 

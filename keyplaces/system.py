@@ -9,7 +9,7 @@
 3. the bag is a document for IpLSI; when a fold-in completes, clustering the window's p(z|d)
    may select key-places. The documents wait for their update with their descriptors (up to the
    first window's 500 frames), and those a vocabulary update made stale are indexed again when the
-   update starts (`_add_document`);
+   update starts (`keyplaces.documents.DocumentQueue`);
 4. keyframes enter the pose graph once they leave the bundle-adjustment window (their relative
    pose is final then); each new key-place becomes a map entry whose representative keyframe is
    matched against earlier key-places, and verified loops become pose-graph factors.
@@ -19,11 +19,15 @@ as an appearance keyframe (`appearance_keyframe_id`; the front end's appearance 
 vocabulary its words): a key-place it represents has no pose-graph node, and loop closure links
 it to its place by two-view geometry alone.
 
-`finish()` flushes every stage; `trajectory()` gives every frame's pose from the optimised graph.
+`process()` returns a `FrameResult`: the frame's odometry and what the stages after the front end
+produced (`MappedFrame`: the vocabulary update, the new key-places and their loop checks).
+`finish()` flushes every stage and returns what that produced; `trajectory()` gives every frame's
+pose from the optimised graph.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from keyplaces.config import KeyplacesConfig
+from keyplaces.documents import DocumentQueue
 from keyplaces.evaluation.frame_words import FrameWords
 from keyplaces.loopclosure.closer import KeyPlaceEntry, LoopCandidate, LoopCloser, get_loop_closer
 from keyplaces.loopclosure.config import get_pose_graph
@@ -44,6 +49,7 @@ from keyplaces.slam import FrontEnd, build_front_end
 from keyplaces.slam.types import FrameOdometry
 from keyplaces.timing import StageTimer
 from keyplaces.topics import IncrementalPLSI, make_topic_model
+from keyplaces.topics.buffer import WindowUpdate
 from keyplaces.types import Calibration, Frame, VocabularyUpdate
 from keyplaces.vocab import OnlineVocabulary, build_vocabulary
 from keyplaces.vocab.bow import stack_bags
@@ -67,6 +73,64 @@ class KeyPlaceRecord:
     keyplace: KeyPlace
     node_id: int | None
     note: str = ""
+
+
+@dataclass
+class KeyframeState:
+    """A front-end keyframe as the back end reads it, copied right after a frame: the front end goes
+    on changing the poses (bundle adjustment) and, for a monocular camera, the points of the
+    keyframes in its window while the back end works on earlier frames. points_c: None once the
+    keyframe has left the window (the front end no longer holds its features)."""
+
+    T_w_c: np.ndarray
+    T_prev_cur: np.ndarray
+    covariance: np.ndarray | None
+    linked_by_prior: bool
+    points_c: np.ndarray | None
+
+    @classmethod
+    def of(cls, record) -> KeyframeState:
+        points = record.points_c.copy() if len(record.points_c) else None
+        covariance = None if record.covariance is None else record.covariance.copy()
+        return cls(record.T_w_c.copy(), record.T_prev_cur.copy(), covariance, record.linked_by_prior, points)
+
+
+@dataclass
+class TrackedFrame:
+    """What the back end takes from the front end for one frame: its odometry, the new keyframe's
+    features (when it made one) and the state of the newest keyframes after it."""
+
+    odometry: FrameOdometry
+    keyframes: dict[int, KeyframeState]
+    new_keyframe: KeyframeData | None = None
+
+
+@dataclass
+class MappedFrame:
+    """What the stages after the front end produced for frame `index`: the vocabulary update it
+    triggered, the key-places selected (with the loop checks each made) when a topic window ended."""
+
+    index: int
+    vocabulary_update: VocabularyUpdate | None = None
+    keyplaces: list[KeyPlaceRecord] = field(default_factory=list)
+    loops: list[LoopCandidate] = field(default_factory=list)
+
+
+@dataclass
+class FrameResult:
+    """What `MappingSystem.process(frame)` produced: the frame's odometry, and the mapping of the
+    frames the back end completed since the last call (this frame's)."""
+
+    odometry: FrameOdometry
+    mapped: list[MappedFrame]
+
+    @property
+    def keyplaces(self) -> list[KeyPlaceRecord]:
+        return [record for m in self.mapped for record in m.keyplaces]
+
+    @property
+    def loops(self) -> list[LoopCandidate]:
+        return [loop for m in self.mapped for loop in m.loops]
 
 
 @dataclass
@@ -117,10 +181,9 @@ class MappingSystem:
         # per clustered window: {window, documents, classes}; says why a run found no key-place
         self.place_windows_: list[dict] = []
         self.vocabulary_updates_: list[dict] = []
-        self._n_topic_updates = 0
         self._keyframe_data: dict[int, KeyframeData] = {}
-        # frame id -> (descriptors, vocabulary version that indexed them) of the topic model's queued documents
-        self._queued_descriptors: dict[int, tuple[np.ndarray, int]] = {}
+        self.documents = DocumentQueue(topic_model, vocabulary, self.timer)
+        self._front_keyframes: dict[int, KeyframeState] = {}  # the newest keyframes after the frame being mapped
         self.keep_frame_descriptors = keep_frame_descriptors
         self._kept_descriptors: dict[int, np.ndarray] = {}
         self._kept_entry_bytes: dict[int, int] = {}
@@ -135,63 +198,104 @@ class MappingSystem:
     def pose_graph(self) -> PoseGraph:
         return self.graph.graph if self.sparse else self.graph
 
+    @property
+    def finished(self) -> bool:
+        """True once `finish()` has flushed the stages: the system takes no more frames."""
+        return self._finished
+
     # ------------------------------------------------------------------ per frame
 
-    def process(self, frame: Frame) -> FrameOdometry:
+    def process(self, frame: Frame) -> FrameResult:
+        """Track `frame`, then map it: vocabulary, topics, places, loop closure."""
         if self._finished:
             raise RuntimeError("MappingSystem.process after finish()")
         with self.timer.stage("frontend"):
             odometry = self.front_end.process(frame)
-        self.state.frame_keyframe[odometry.index] = odometry.keyframe_id
-        self.state.frame_status[odometry.index] = odometry.status
+        return FrameResult(odometry, [self._map_frame(self._tracked(odometry))])
+
+    def finish(self) -> list[MappedFrame]:
+        """Flush the stages: the last tracks, the pending documents, the last window's places; what
+        that produced, under the last frame's index."""
+        if self._finished:
+            return []
+        with self.timer.stage("vocabulary"):
+            self.vocabulary.add_tracks(self.front_end.finish())
+        window = self.documents.flush()
+        selected = self._discover(window)
+        with self.timer.stage("places"):
+            selected += self.discovery.finish()
+        flushed = MappedFrame(self.last_frame)
+        self._front_keyframes = self._recent_keyframes()
+        with self.timer.stage("loopclosure"):
+            self._extend_graph(final=True)
+            self._map_keyplaces(selected, flushed)
+            self.graph.update()
+        self._finished = True
+        return [flushed]
+
+    def _tracked(self, odometry: FrameOdometry) -> TrackedFrame:
+        new_keyframe = None
         if odometry.is_keyframe:
-            self._remember_keyframe(odometry)
-        elif not odometry.pose_measured:
-            self._remember_appearance_keyframe(odometry)
-        if self.keep_frame_descriptors:
-            self._kept_descriptors[odometry.index] = np.array(odometry.descriptors, copy=True)
-            self._kept_entry_bytes[odometry.index] = (odometry.keypoints.nbytes + odometry.descriptors.nbytes
-                                                      + odometry.points_c.nbytes)
+            record = self.front_end.keyframe(odometry.keyframe_id)
+            new_keyframe = KeyframeData(record.keypoints.copy(), record.descriptors.copy(), record.points_c.copy(),
+                                        frame_id=odometry.index)
+        return TrackedFrame(odometry, self._recent_keyframes(), new_keyframe)
+
+    def _recent_keyframes(self) -> dict[int, KeyframeState]:
+        """The newest keyframes, as many as the back end can still read: those not yet in the pose
+        graph (at most graph_lag_keyframes, plus the frame's own) and the one they link to."""
+        keyframes = self.front_end.keyframes
+        newest = itertools.islice(reversed(keyframes), self.graph_lag_keyframes + 2)
+        return {kf_id: KeyframeState.of(keyframes[kf_id]) for kf_id in newest}
+
+    def _map_frame(self, tracked: TrackedFrame) -> MappedFrame:
+        """The stages after the front end, for one tracked frame."""
+        odometry = tracked.odometry
+        self._front_keyframes = tracked.keyframes
+        self._remember(tracked)
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(odometry.ended_tracks)
             indexed_by = self.vocabulary.version  # an update the frame triggers maps its bag by Γ
             bag, update = self.vocabulary.index_frame(odometry.descriptors)
         if update is not None:
             self._apply_vocabulary_update(update)
-        self._add_document(bag, odometry.index, odometry.descriptors, indexed_by)
+        window = self.documents.add(odometry.index, bag, odometry.descriptors, indexed_by)
+        selected = self._discover(window)
+        mapped = MappedFrame(odometry.index, update)
         with self.timer.stage("loopclosure"):
+            self._map_keyplaces(selected, mapped)
             self._extend_graph(final=False)
-        return odometry
-
-    def finish(self) -> None:
-        """Flush the stages: the last tracks, the pending documents, the last window's places."""
-        if self._finished:
-            return
-        with self.timer.stage("vocabulary"):
-            self.vocabulary.add_tracks(self.front_end.finish())
-            self._requantise_queued_documents()
-        with self.timer.stage("topics"):
-            self.topic_model.flush()
-        self._queued_descriptors.clear()
-        new = self._after_topic_update()
-        with self.timer.stage("places"):
-            new += self.discovery.finish()
-        with self.timer.stage("loopclosure"):
-            self._extend_graph(final=True)
-            for keyplace in new:
-                self._add_keyplace(keyplace)
-            self.graph.update()
-        self._finished = True
+        return mapped
 
     # ------------------------------------------------------------------ stages
 
-    def _remember_keyframe(self, odometry: FrameOdometry) -> None:
-        kf_id = odometry.keyframe_id
+    def _remember(self, tracked: TrackedFrame) -> None:
+        odometry = tracked.odometry
+        self.state.frame_keyframe[odometry.index] = odometry.keyframe_id
+        self.state.frame_status[odometry.index] = odometry.status
+        self._follow_keyframe_points(tracked.keyframes)
+        if odometry.is_keyframe:
+            self._remember_keyframe(odometry.keyframe_id, tracked.new_keyframe)
+        elif not odometry.pose_measured:
+            self._remember_appearance_keyframe(odometry)
+        if self.keep_frame_descriptors:
+            self._kept_descriptors[odometry.index] = np.array(odometry.descriptors, copy=True)
+            self._kept_entry_bytes[odometry.index] = (odometry.keypoints.nbytes + odometry.descriptors.nbytes
+                                                      + odometry.points_c.nbytes)
+
+    def _remember_keyframe(self, kf_id: int, data: KeyframeData) -> None:
         self.state.pending_keyframes.append(kf_id)
-        self.state.keyframe_frame[kf_id] = odometry.index
-        record = self.front_end.keyframe(kf_id)
-        self._keyframe_data[kf_id] = KeyframeData(record.keypoints, record.descriptors, record.points_c,
-                                                  frame_id=odometry.index)
+        self.state.keyframe_frame[kf_id] = data.frame_id
+        self._keyframe_data[kf_id] = data
+
+    def _follow_keyframe_points(self, keyframes: dict[int, KeyframeState]) -> None:
+        """Carry the front end's changes to the points of the keyframes in its window (a monocular
+        camera triangulates more of them as later keyframes arrive) into the kept keyframe data,
+        in place: the loop-closure map's entries hold the same arrays."""
+        for kf_id, state in keyframes.items():
+            data = self._keyframe_data.get(kf_id)
+            if state.points_c is not None and data is not None and data.points_c.shape == state.points_c.shape:
+                np.copyto(data.points_c, state.points_c)
 
     def _remember_appearance_keyframe(self, odometry: FrameOdometry) -> None:
         """A frame without a pose keeps its own features, with no 3D points, under its appearance
@@ -208,51 +312,26 @@ class MappingSystem:
         self.vocabulary_updates_.append({"version": update.version, "words_before": update.n_words_old,
                                          "words_after": update.n_words_new})
 
-    def _add_document(self, bag: sp.csr_matrix, frame_index: int, descriptors: np.ndarray, indexed_by: int) -> None:
-        """Queue the frame's bag in the topic model. The documents of an update are quantised by the
-        vocabulary current when the update starts: queued frames indexed before a vocabulary update
-        are indexed again (their descriptors wait with them). Γ maps old word ids to new ones, but it
-        cannot give a feature a word the vocabulary did not have when the feature was indexed: while
-        the first window fills, the vocabulary grows from tens of words to thousands, and its early
-        frames' bags would otherwise look unlike later views of the same place."""
-        model = self.topic_model
-        self._queued_descriptors[frame_index] = (descriptors, indexed_by)
-        if model.documents_due == 1:
-            with self.timer.stage("vocabulary"):
-                self._requantise_queued_documents()
-        with self.timer.stage("topics"):
-            model.partial_fit(bag, [frame_index])
-        if model.n_pending == 0:
-            self._queued_descriptors.clear()
-        for keyplace in self._after_topic_update():
-            with self.timer.stage("loopclosure"):
-                self._add_keyplace(keyplace)
-
-    def _requantise_queued_documents(self) -> None:
-        """Index again the topic model's queued documents that an older vocabulary version indexed."""
-        version = self.vocabulary.version
-        queued = self.topic_model.pending_doc_ids.tolist()
-        stale = [i for i, frame in enumerate(queued) if self._queued_descriptors[frame][1] != version]
-        if not stale:
-            return
-        bags = [self.vocabulary.bag_of_words(self._queued_descriptors[queued[i]][0]) for i in stale]
-        self.topic_model.replace_pending(stale, sp.vstack(bags, format="csr"))
-
-    def _after_topic_update(self) -> list[KeyPlace]:
-        """Key-places selected by the windows the topic model completed since the last call."""
-        if not self.topic_model.is_fitted or len(self.topic_model.updates_) == self._n_topic_updates:
+    def _discover(self, window: WindowUpdate | None) -> list[KeyPlace]:
+        """Key-places selected by clustering the window a topic-model update left (none without one)."""
+        if window is None:
             return []
-        self._n_topic_updates = len(self.topic_model.updates_)
-        model = self.topic_model
         with self.timer.stage("places"):
-            selected = self.discovery.update(model.p_z_d_, model.doc_ids_, model.window_start_, counts=model.X_)
-        classes = self.discovery.classes_ if len(model.doc_ids_) else np.zeros(0, dtype=np.int64)
-        self.place_windows_.append({"window": self.discovery.n_windows_ - 1, "documents": int(len(model.doc_ids_)),
+            selected = self.discovery.update(window.p_z_d, window.doc_ids, window.window_start, counts=window.counts)
+        n_docs = len(window.doc_ids)
+        classes = self.discovery.classes_ if n_docs else np.zeros(0, dtype=np.int64)
+        self.place_windows_.append({"window": self.discovery.n_windows_ - 1, "documents": int(n_docs),
                                     "classes": int(classes.max(initial=-1)) + 1})
-        if len(model.doc_ids_) >= model.window:
+        if n_docs >= self.topic_model.window:
             self._keep_snapshot()
-        self._forget_keyframe_data(int(model.doc_ids_[0]))
+        self._forget_keyframe_data(int(window.doc_ids[0]))
         return selected
+
+    def _map_keyplaces(self, selected: list[KeyPlace], mapped: MappedFrame) -> None:
+        for keyplace in selected:
+            record, loops = self._add_keyplace(keyplace)
+            mapped.keyplaces.append(record)
+            mapped.loops.extend(loops)
 
     def _keep_snapshot(self) -> None:
         kept = self.snapshots_
@@ -281,7 +360,7 @@ class MappingSystem:
                 self.graph.update()
 
     def _add_keyframe_to_graph(self, kf_id: int) -> None:
-        record = self.front_end.keyframe(kf_id)
+        record = self._front_keyframes[kf_id]
         in_graph = self.state.keyframes_in_graph
         if not in_graph:
             if self.sparse:
@@ -290,7 +369,7 @@ class MappingSystem:
                 self.graph.add_node(kf_id, record.T_w_c)
             in_graph.append(kf_id)
             return
-        previous = self.front_end.keyframe(in_graph[-1])
+        previous = self._front_keyframes[in_graph[-1]]
         if record.linked_by_prior:
             T_prev_cur = record.T_prev_cur
         else:
@@ -306,19 +385,19 @@ class MappingSystem:
             self.graph.add_odometry(in_graph[-1], kf_id, T_prev_cur, covariance)
         in_graph.append(kf_id)
 
-    def _add_keyplace(self, keyplace: KeyPlace) -> None:
+    def _add_keyplace(self, keyplace: KeyPlace) -> tuple[KeyPlaceRecord, list[LoopCandidate]]:
+        """Put a selected key-place in the map: its record and the loop checks it made."""
         record = KeyPlaceRecord(keyplace, None)
         self.keyplaces_.append(record)
         appearance_id = appearance_keyframe_id(keyplace.representative_id)
         if appearance_id in self._keyframe_data:
             # no pose: no pose-graph node, but a map entry that two-view checks can link to its place
             record.note = "representative frame has no pose: linked to places by two-view geometry only"
-            self._query_and_store(keyplace, appearance_id)
-            return
+            return record, self._query_and_store(keyplace, appearance_id)
         kf_id = self.state.frame_keyframe.get(keyplace.representative_id)
         if kf_id is None or kf_id not in self._keyframe_data:
             record.note = "representative frame has no keyframe with features"
-            return
+            return record, []
         if kf_id not in self.state.keyframes_in_graph:
             self._extend_graph(final=True)
         if self.sparse:
@@ -327,19 +406,19 @@ class MappingSystem:
                     self.graph.add_keyplace(kf_id)
                 except ValueError as exc:
                     record.note = str(exc)
-                    return
+                    return record, []
         record.node_id = kf_id
         with self.loop_timer.stage("graph_update"):
             self.graph.update()
-        self._query_and_store(keyplace, kf_id)
+        return record, self._query_and_store(keyplace, kf_id)
 
-    def _query_and_store(self, keyplace: KeyPlace, kf_id: int) -> None:
+    def _query_and_store(self, keyplace: KeyPlace, kf_id: int) -> list[LoopCandidate]:
         """Match the key-place's keyframe `kf_id` against the map's earlier key-places, then store it."""
         keyframe = self._keyframe_data[kf_id]
         bag = sp.csr_matrix(self.vocabulary.bag_of_words(keyframe.descriptors), dtype=np.float64)
         entry = KeyPlaceEntry(keyplace.id, kf_id, keyplace.representative_id, keyframe, bag)
         with self.loop_timer.stage("keyplace_query_and_check"):
-            self.loop_closer.close(entry, self.graph)
+            return self.loop_closer.close(entry, self.graph)
 
     # ------------------------------------------------------------------ persistence
 
@@ -433,6 +512,19 @@ class MappingSystem:
             keyplace_frames=np.array([k.representative_id for k in in_map], dtype=np.int64),
             keyplace_members=[np.asarray(k.member_ids, dtype=np.int64) for k in in_map],
             keyplace_entry_bytes=np.array([entries[k.id].keyframe.nbytes for k in in_map], dtype=np.int64))
+
+    def map_points(self) -> list[tuple[int, np.ndarray]]:
+        """(key-place id, (n, 3) float64 world points) of each map entry with an optimised pose: the
+        landmarks its keyframe measured (finite ones), placed by that pose."""
+        poses = self.keyframe_poses()
+        out = []
+        for entry in self.loop_closer.map.entries:
+            if entry.node_id not in poses:
+                continue
+            points = entry.keyframe.points_c[np.isfinite(entry.keyframe.points_c).all(axis=1)].astype(np.float64)
+            T = poses[entry.node_id]
+            out.append((entry.keyplace_id, points @ T[:3, :3].T + T[:3, 3]))
+        return out
 
     def map_memory_bytes(self) -> int:
         return self.loop_closer.map.memory_bytes()

@@ -18,19 +18,15 @@ def discover_over_stream(X, topic_model, discovery: PlaceDiscovery, doc_ids=None
     batch = batch or topic_model.fold_in
     key_places: list[KeyPlace] = []
 
-    def after_updates(n_before: int) -> None:
-        if topic_model.is_fitted and len(topic_model.updates_) > n_before:
-            key_places.extend(discovery.update(topic_model.p_z_d_, topic_model.doc_ids_,
-                                               topic_model.window_start_, counts=topic_model.X_))
+    def after(update) -> None:
+        if update is not None:
+            key_places.extend(discovery.update(update.p_z_d, update.doc_ids, update.window_start,
+                                               counts=update.counts))
             if on_window is not None:
                 on_window(discovery)
 
     for start in range(0, n_docs, batch):
-        n_before = len(topic_model.updates_) if topic_model.is_fitted else 0
-        topic_model.partial_fit(X[start:start + batch], doc_ids[start:start + batch])
-        after_updates(n_before)
-    n_before = len(topic_model.updates_) if topic_model.is_fitted else 0
-    topic_model.flush()
-    after_updates(n_before)
+        after(topic_model.partial_fit(X[start:start + batch], doc_ids[start:start + batch]))
+    after(topic_model.flush())
     key_places.extend(discovery.finish())
     return key_places

@@ -100,7 +100,8 @@ def test_lda_window_slides_and_separates_planted_topics():
 
 def test_lda_remaps_words_and_grows_its_vocabulary():
     X, _ = planted_two_topic_stream(50, np.random.default_rng(1))
-    model = SlidingWindowLDA(n_topics=2, window=40, fold_in=10, seed=0).partial_fit(X)
+    model = SlidingWindowLDA(n_topics=2, window=40, fold_in=10, seed=0)
+    model.partial_fit(X)
     components = model.lda_.components_.copy()
     window = model.X_.toarray()
     # words 0 and 1 merge into new word 0; the others shift down by one; one new word (19) has no source

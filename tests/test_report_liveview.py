@@ -48,11 +48,12 @@ def test_a_recording_of_a_short_run_is_written(tmp_path):
     assert size > 5 * 120 * 160 * 3 * 0.5  # five images, even compressed noise stays large
 
 
-def test_the_pipeline_hook_logs_new_keyplaces_and_loops_once(tmp_path):
+def test_the_pipeline_hook_logs_the_frame_results_keyplaces_and_loops(tmp_path):
     pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'keyplaces[viz]')")
     from types import SimpleNamespace as NS
 
     from keyplaces.loopclosure.closer import LoopCandidate
+    from keyplaces.system import FrameResult, MappedFrame
     from keyplaces.types import Calibration, Frame
 
     view = LiveView(enabled=True, sink=str(tmp_path / "hook.rrd"))
@@ -60,17 +61,19 @@ def test_the_pipeline_hook_logs_new_keyplaces_and_loops_once(tmp_path):
     original_keyplace, original_loop = view.log_keyplace, view.log_loop
     view.log_keyplace = lambda *a: (logged["keyplaces"].append(a[0]), original_keyplace(*a))
     view.log_loop = lambda *a: (logged["loops"].append((a[0], a[1], a[4])), original_loop(*a))
-    system = NS(calibration=Calibration(fx=100.0, fy=100.0, cx=80.0, cy=60.0, width=160, height=120),
-                keyplaces_=[], loops=[])
+    calibration = Calibration(fx=100.0, fy=100.0, cx=80.0, cy=60.0, width=160, height=120)
     for i in range(6):
         T = np.eye(4)
         T[0, 3] = i
         frame = Frame(index=i, timestamp=0.1 * i, left=np.zeros((120, 160), np.uint8))
+        mapped = MappedFrame(i)
         if i == 3:
-            system.keyplaces_ += [NS(keyplace=NS(id=0, representative_id=1)), NS(keyplace=NS(id=1, representative_id=2))]
+            mapped.keyplaces += [NS(keyplace=NS(id=0, representative_id=1)), NS(keyplace=NS(id=1, representative_id=2))]
         if i == 5:
-            system.loops.append(LoopCandidate(1, 0, 2, 1, 0.8, accepted=True))
-        view.after_frame(frame, NS(T_w_c=T, keypoints=np.zeros((3, 2), np.float32)), system)
-    view.log_new_results(system)
+            mapped.loops.append(LoopCandidate(1, 0, 2, 1, 0.8, accepted=True))
+        view.after_frame(frame, FrameResult(NS(T_w_c=T, keypoints=np.zeros((3, 2), np.float32)), [mapped]), calibration)
+    final = MappedFrame(5, keyplaces=[NS(keyplace=NS(id=2, representative_id=4))],
+                        loops=[LoopCandidate(2, 1, 4, 2, 0.7, accepted=False)])
+    view.log_mapped([final])
     view.close()
-    assert logged == {"keyplaces": [0, 1], "loops": [(1, 0, True)]}
+    assert logged == {"keyplaces": [0, 1, 2], "loops": [(1, 0, True), (2, 1, False)]}

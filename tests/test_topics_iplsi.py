@@ -186,7 +186,8 @@ def test_a_sequence_shorter_than_one_fold_in_is_fitted_on_flush(stream):
 
 def test_all_empty_documents_do_not_crash():
     model = IncrementalPLSI(3, window=10, fold_in=5, seed=0)
-    model.partial_fit(sp.csr_matrix((10, 4))).partial_fit(sp.csr_matrix((5, 4)))
+    model.partial_fit(sp.csr_matrix((10, 4)))
+    model.partial_fit(sp.csr_matrix((5, 4)))
     np.testing.assert_allclose(model.p_z_d_, 1 / 3)
 
 
@@ -266,7 +267,8 @@ def test_a_slid_window_carries_its_by_word_order_from_the_last_window():
 def test_parameters_never_go_subnormal():
     X = planted_place_stream(n_places=10, frames_per_place=30, laps=1, n_topics=10, n_words=800,
                              doc_length=100, seed=1).X
-    model = IncrementalPLSI(10, window=200, fold_in=50, seed=0).partial_fit(X)
+    model = IncrementalPLSI(10, window=200, fold_in=50, seed=0)
+    model.partial_fit(X)
     for values in (model.p_w_z_, model.p_z_d_):
         assert not np.any((values > 0) & (values < np.finfo(np.float64).tiny))
     np.testing.assert_allclose(model.p_w_z_.sum(axis=0), 1.0, rtol=1e-12)

@@ -2,11 +2,28 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
 from keyplaces.topics.counts import as_counts, with_n_words
 from keyplaces.topics.errors import TopicInputError
+
+
+@dataclass
+class WindowUpdate:
+    """The window as an update left it, what place discovery clusters.
+
+    p_z_d: (n_window, K) float64; doc_ids: (n_window,) int64 frame ids, oldest first; window_start:
+    stream index of the window's first document; counts: (n_window, n_words) CSR, the window's
+    counts; record: the update's entry of `updates_` (kind, sizes, seconds)."""
+
+    p_z_d: np.ndarray
+    doc_ids: np.ndarray
+    window_start: int
+    counts: sp.csr_matrix
+    record: dict
 
 
 class BufferedWindowModel:
@@ -59,8 +76,9 @@ class BufferedWindowModel:
         self._pending = [sp.vstack(rows, format="csr")]
         self._pending_ids = [self.pending_doc_ids]
 
-    def partial_fit(self, X_new, doc_ids=None):
-        """Queue documents and run every update that is due.
+    def partial_fit(self, X_new, doc_ids=None) -> WindowUpdate | None:
+        """Queue documents and run every update that is due; return the window after the last of
+        them, or None when no update ran.
 
         X_new: (n_new, n_words) counts (scipy.sparse or dense) in the current vocabulary; n_words
         may exceed that of earlier calls (new words), or be smaller (indexed before it grew).
@@ -74,20 +92,27 @@ class BufferedWindowModel:
         if doc_ids.shape[0] != n_new:
             raise TopicInputError(f"partial_fit: {n_new} documents but {doc_ids.shape[0]} doc_ids")
         if n_new == 0:
-            return self
+            return None
         self.n_words_ = max(self.n_words_, X_new.shape[1])
         self.n_seen_ += n_new
         self._pending.append(X_new)
         self._pending_ids.append(doc_ids)
+        update = None
         while self.n_pending >= self._due():
             self._run_update(self._due())
-        return self
+            update = self._window_update()
+        return update
 
-    def flush(self):
-        """Process the documents still pending (the end of a stream)."""
-        if self.n_pending:
-            self._run_update(self.n_pending)
-        return self
+    def flush(self) -> WindowUpdate | None:
+        """Process the documents still pending (the end of a stream); the window after it, or None
+        when none was pending."""
+        if not self.n_pending:
+            return None
+        self._run_update(self.n_pending)
+        return self._window_update()
+
+    def _window_update(self) -> WindowUpdate:
+        return WindowUpdate(self.p_z_d_, self.doc_ids_, self.window_start_, self.X_, self.updates_[-1])
 
     def _run_update(self, n: int) -> None:
         raise NotImplementedError
