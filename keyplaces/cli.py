@@ -180,6 +180,9 @@ def run(
     keep_descriptors: Annotated[bool, typer.Option(
         "--keep-descriptors", help="keep every frame's descriptors and write their bags to OUT/frame_words.npz "
         "for `keyplaces compression` (memory grows with the frames)")] = False,
+    one_thread: Annotated[bool, typer.Option(
+        "--one-thread", help="map each frame right after tracking it, on one thread, instead of on a thread "
+        "behind the front end (for debugging; the results are the same)")] = False,
     verbose: VerboseOpt = 0,
 ) -> None:
     """Run keyplaces on a sequence and write a results folder."""
@@ -207,7 +210,7 @@ def run(
     live_view = LiveView(enabled=live is not None, sink=live or "spawn")
     result = Pipeline(data if data is not None else Path("synthetic"), out, cfg, progress=progress,
                       live_view=live_view, checkpoint_every=checkpoint_every, resume=resume,
-                      overwrite=overwrite, keep_descriptors=keep_descriptors).run()
+                      overwrite=overwrite, keep_descriptors=keep_descriptors, back_end_thread=not one_thread).run()
     if timestamped:
         link_latest(result.out_dir)
     if not quiet_mode["on"]:

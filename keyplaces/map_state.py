@@ -136,7 +136,9 @@ def mapping_system_state(system, source: dict | None = None) -> tuple[dict, dict
 
 def save_mapping_system(system, path: str | Path, source: dict | None = None) -> Path:
     """Write the whole system to `path` (one .npz, atomically: an interrupted save keeps the old file);
-    `source`, the data the system was built from (`data_source`), lets a resume check it is given the same."""
+    `source`, the data the system was built from (`data_source`), lets a resume check it is given the same.
+    A back end on its own thread is waited for first: the file holds every frame tracked so far."""
+    system.wait()
     header, arrays = mapping_system_state(system, source)
     return write_state(path, header, arrays)
 

@@ -60,7 +60,7 @@ class Pipeline:
     def __init__(self, data: str | Path, out_dir: str | Path, config: KeyplacesConfig,
                  progress: bool = True, live_view: LiveView | None = None, checkpoint_every: int | None = None,
                  resume: str | Path | None = None, overwrite: bool = False,
-                 keep_descriptors: bool = False):
+                 keep_descriptors: bool = False, back_end_thread: bool = True):
         """checkpoint_every: write map.kpmap (atomically) every this many frames and after the
         last frame (before the stages are flushed). resume: a map file to continue from: the frames
         after its last one are processed (config: pass the map's own, see keyplaces.map_state).
@@ -71,11 +71,16 @@ class Pipeline:
         files only when it has succeeded: a run that fails leaves the earlier results as they were.
 
         keep_descriptors: keep every frame's descriptors during the run and write their bags in the
-        final vocabulary to frame_words.npz (`keyplaces compression` reads it)."""
+        final vocabulary to frame_words.npz (`keyplaces compression` reads it).
+
+        back_end_thread: map the frames (vocabulary, topics, places, loop closure) on a thread of
+        their own behind the front end (`MappingSystem.start_back_end_thread`); off, each frame is
+        mapped right after it is tracked, on this thread. The results are the same."""
         if keep_descriptors and resume is not None:
             raise ConfigError(f"--keep-descriptors with --resume {resume}: the map file does not hold the "
                               "descriptors of the frames before it; run the whole sequence with --keep-descriptors")
         self.keep_descriptors = keep_descriptors
+        self.back_end_thread = back_end_thread
         self.data = data
         self.checkpoint_every = checkpoint_every
         self.resume = None if resume is None else Path(resume)
@@ -136,7 +141,14 @@ class Pipeline:
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)
         else:
             self.system = build_mapping_system(self.config, seq.calibration, self.keep_descriptors)
-        self._feed(seq)
+        if self.back_end_thread:
+            self.system.start_back_end_thread()
+        try:
+            self._feed(seq)
+        finally:
+            self.system.close()
+        if self.system.back_end_queue_ is not None:
+            self.summary["back_end_queue"] = self.system.back_end_queue_
         self.live_view.close()
         for name, stats in self.system.timer.samples_s.items():
             self.timer.samples_s[name].extend(stats)

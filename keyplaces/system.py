@@ -23,6 +23,14 @@ it to its place by two-view geometry alone.
 produced (`MappedFrame`: the vocabulary update, the new key-places and their loop checks).
 `finish()` flushes every stage and returns what that produced; `trajectory()` gives every frame's
 pose from the optimised graph.
+
+With `start_back_end_thread()`, steps 2-4 (the back end) run on a thread of their own behind a
+bounded queue, as ORB-SLAM runs local mapping and loop closing behind tracking: `process()` returns
+once the frame is tracked and queued (its result then brings the frames the back end finished
+since the last call), and waits while the queue is full. The back end reads the front end only
+through what `process()` copied for it right after the frame (`TrackedFrame`), so it sees the
+front end as a one-thread run does and the results are that run's. An exception in the back end
+is raised by the next `process()`, `wait()` or `finish()`; `close()` stops the thread.
 """
 
 from __future__ import annotations
@@ -53,10 +61,16 @@ from keyplaces.topics.buffer import WindowUpdate
 from keyplaces.types import Calibration, Frame, VocabularyUpdate
 from keyplaces.vocab import OnlineVocabulary, build_vocabulary
 from keyplaces.vocab.bow import stack_bags
+from keyplaces.worker import QueuedWorker
 
 log = logging.getLogger(__name__)
 
 STAGES = ("frontend", "vocabulary", "topics", "places", "loopclosure")
+
+# Tracked frames the back end's thread may fall behind by before the front end waits for it.
+BACK_END_QUEUE_FRAMES = 32
+# How long stopping the back end's thread waits for the frame at hand.
+BACK_END_JOIN_S = 30.0
 
 
 def appearance_keyframe_id(frame_index: int) -> int:
@@ -119,7 +133,8 @@ class MappedFrame:
 @dataclass
 class FrameResult:
     """What `MappingSystem.process(frame)` produced: the frame's odometry, and the mapping of the
-    frames the back end completed since the last call (this frame's)."""
+    frames the back end completed since the last call (one thread: this frame's; on its own
+    thread: none, one or several earlier frames', in order)."""
 
     odometry: FrameOdometry
     mapped: list[MappedFrame]
@@ -184,6 +199,10 @@ class MappingSystem:
         self._keyframe_data: dict[int, KeyframeData] = {}
         self.documents = DocumentQueue(topic_model, vocabulary, self.timer)
         self._front_keyframes: dict[int, KeyframeState] = {}  # the newest keyframes after the frame being mapped
+        self._back_end: QueuedWorker | None = None
+        self._incomplete = False  # the back end's thread stopped with frames unmapped
+        # after the back end's thread has stopped: {capacity, max_length, blocked_puts} of its queue
+        self.back_end_queue_: dict | None = None
         self.keep_frame_descriptors = keep_frame_descriptors
         self._kept_descriptors: dict[int, np.ndarray] = {}
         self._kept_entry_bytes: dict[int, int] = {}
@@ -206,18 +225,31 @@ class MappingSystem:
     # ------------------------------------------------------------------ per frame
 
     def process(self, frame: Frame) -> FrameResult:
-        """Track `frame`, then map it: vocabulary, topics, places, loop closure."""
+        """Track `frame`, then map it (vocabulary, topics, places, loop closure) now, or queue it
+        for the back end's thread (`start_back_end_thread`)."""
         if self._finished:
             raise RuntimeError("MappingSystem.process after finish()")
+        self._check_complete()
         with self.timer.stage("frontend"):
             odometry = self.front_end.process(frame)
-        return FrameResult(odometry, [self._map_frame(self._tracked(odometry))])
+        tracked = self._tracked(odometry)
+        if self._back_end is None:
+            return FrameResult(odometry, [self._map_frame(tracked)])
+        self._back_end.put(tracked)
+        return FrameResult(odometry, self._back_end.take())
 
     def finish(self) -> list[MappedFrame]:
-        """Flush the stages: the last tracks, the pending documents, the last window's places; what
-        that produced, under the last frame's index."""
+        """Flush the stages: the last tracks, the pending documents, the last window's places. What
+        the back end mapped since the last `process()`, then what the flush produced (under the last
+        frame's index)."""
         if self._finished:
             return []
+        self._check_complete()
+        mapped = []
+        if self._back_end is not None:
+            self._back_end.wait()
+            mapped = self._back_end.take()
+            self.close()
         with self.timer.stage("vocabulary"):
             self.vocabulary.add_tracks(self.front_end.finish())
         window = self.documents.flush()
@@ -231,7 +263,39 @@ class MappingSystem:
             self._map_keyplaces(selected, flushed)
             self.graph.update()
         self._finished = True
-        return [flushed]
+        return mapped + [flushed]
+
+    # ------------------------------------------------------------------ the back end's thread
+
+    def start_back_end_thread(self, queue_frames: int = BACK_END_QUEUE_FRAMES) -> None:
+        """Map frames on a thread of their own from now on, behind a queue of at most
+        `queue_frames` tracked frames: `process()` returns once its frame is tracked and queued,
+        and waits while the queue is full. The results are those of one thread."""
+        if self._back_end is None:
+            self._back_end = QueuedWorker(self._map_frame, queue_frames, "keyplaces back end")
+
+    def wait(self) -> None:
+        """Block until the back end has mapped every frame tracked so far (a no-op on one thread);
+        the system's state is then that of a one-thread run after the same frames."""
+        self._check_complete()
+        if self._back_end is not None:
+            self._back_end.wait()
+
+    def close(self) -> None:
+        """Stop the back end's thread: once `finish()` has waited for it, or after an error or an
+        interruption. Frames still queued are then dropped, and the system, missing them, refuses
+        to go on or to be saved."""
+        worker, self._back_end = self._back_end, None
+        if worker is not None:
+            worker.close(timeout_s=BACK_END_JOIN_S)
+            self._incomplete = not worker.complete
+            self.back_end_queue_ = {"capacity": worker.capacity, "max_length": worker.max_length,
+                                    "blocked_puts": worker.blocked_puts}
+
+    def _check_complete(self) -> None:
+        if self._incomplete:
+            raise RuntimeError("the back end's thread was stopped before it had mapped every tracked frame; "
+                               "this system cannot go on (load its last saved map instead)")
 
     def _tracked(self, odometry: FrameOdometry) -> TrackedFrame:
         new_keyframe = None

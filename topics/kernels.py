@@ -20,7 +20,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-_COMPILE = dict(cache=True, boundscheck=False, error_model="numpy", fastmath=True)
+_COMPILE = dict(cache=True, nogil=True, boundscheck=False, error_model="numpy", fastmath=True)
 
 
 def e_step_by_word(colptr, rows, weights, theta, phi, q_floor, need_words):
