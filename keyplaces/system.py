@@ -68,7 +68,7 @@ log = logging.getLogger(__name__)
 STAGES = ("frontend", "vocabulary", "topics", "places", "loopclosure")
 
 # Tracked frames the back end's thread may fall behind by before the front end waits for it.
-BACK_END_QUEUE_FRAMES = 32
+BACK_END_QUEUE_FRAMES = 64
 # How long stopping the back end's thread waits for the frame at hand.
 BACK_END_JOIN_S = 30.0
 
@@ -201,7 +201,7 @@ class MappingSystem:
         self._front_keyframes: dict[int, KeyframeState] = {}  # the newest keyframes after the frame being mapped
         self._back_end: QueuedWorker | None = None
         self._incomplete = False  # the back end's thread stopped with frames unmapped
-        # after the back end's thread has stopped: {capacity, max_length, blocked_puts} of its queue
+        # after the back end's thread has stopped: its queue's {capacity, max_length, blocked_puts}, its CPU time
         self.back_end_queue_: dict | None = None
         self.keep_frame_descriptors = keep_frame_descriptors
         self._kept_descriptors: dict[int, np.ndarray] = {}
@@ -290,7 +290,7 @@ class MappingSystem:
             worker.close(timeout_s=BACK_END_JOIN_S)
             self._incomplete = not worker.complete
             self.back_end_queue_ = {"capacity": worker.capacity, "max_length": worker.max_length,
-                                    "blocked_puts": worker.blocked_puts}
+                                    "blocked_puts": worker.blocked_puts, "thread_cpu_s": worker.cpu_s}
 
     def _check_complete(self) -> None:
         if self._incomplete:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -22,7 +23,8 @@ class QueuedWorker:
     `close()` stops the thread after the item at hand and drops the ones still queued.
 
     max_length: the most items the queue held just after a `put` (the item being worked on is no
-    longer in it); blocked_puts: how many `put` calls found it full.
+    longer in it); blocked_puts: how many `put` calls found it full; cpu_s: the thread's CPU time
+    in `work`.
     """
 
     def __init__(self, work: Callable[[Any], Any], max_items: int, name: str):
@@ -35,6 +37,7 @@ class QueuedWorker:
         self._closing = threading.Event()
         self.max_length = 0
         self.blocked_puts = 0
+        self.cpu_s = 0.0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -100,6 +103,7 @@ class QueuedWorker:
                 item = self._items.get(timeout=_POLL_S)
             except queue.Empty:
                 continue
+            started = time.thread_time()
             try:
                 if not self._closing.is_set():
                     self._results.append(self._work(item))
@@ -107,4 +111,5 @@ class QueuedWorker:
                 self._error = exc
                 return
             finally:
+                self.cpu_s += time.thread_time() - started
                 self._items.task_done()
