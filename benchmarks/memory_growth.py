@@ -25,9 +25,9 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from keyplaces.config import KeyplacesConfig  # noqa: E402
 from keyplaces.datasets import open_sequence  # noqa: E402
-from keyplaces.system import build_mapping_system  # noqa: E402
+from keyplaces.mapping.config import KeyplacesConfig  # noqa: E402
+from keyplaces.mapping.system import build_mapping_system  # noqa: E402
 
 FRAMES_PER_LAP = 384  # the default office loop (80 m) at 2 m/s and 10 Hz
 

@@ -38,11 +38,11 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from keyplaces.config import KeyplacesConfig, load_config  # noqa: E402
+from keyplaces.core.trajectory_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
 from keyplaces.datasets import open_sequence  # noqa: E402
 from keyplaces.evaluation.evaluate import evaluate_trajectory  # noqa: E402
+from keyplaces.mapping.config import KeyplacesConfig, load_config  # noqa: E402
 from keyplaces.slam import build_front_end  # noqa: E402
-from keyplaces.trajectory_io import read_kitti_poses, read_tum_trajectory  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SEQUENCES = {"kitti06": (DATA / "kitti" / "sequences" / "06", "stereo"),

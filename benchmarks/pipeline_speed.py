@@ -27,9 +27,9 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from keyplaces.config import KeyplacesConfig  # noqa: E402
 from keyplaces.datasets import open_sequence  # noqa: E402
-from keyplaces.system import build_mapping_system  # noqa: E402
+from keyplaces.mapping.config import KeyplacesConfig  # noqa: E402
+from keyplaces.mapping.system import build_mapping_system  # noqa: E402
 
 KITTI_06 = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "06"
 

@@ -16,9 +16,9 @@ import cv2
 import gtsam
 import numpy as np
 
+from keyplaces.core.types import Calibration
 from keyplaces.loopclosure.posegraph import PoseGraph
 from keyplaces.loopclosure.verification import KeyframeData, LoopVerifier
-from keyplaces.types import Calibration
 
 ODOMETRY_COV = np.diag([0.002, 0.002, 0.002, 0.02, 0.02, 0.02]) ** 2
 LOOP_COV = np.diag([0.003, 0.003, 0.003, 0.02, 0.02, 0.02]) ** 2

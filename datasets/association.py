@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from keyplaces.errors import DatasetError
-from keyplaces.sequence import check_timestamps
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.sequence import check_timestamps
 
 log = logging.getLogger(__name__)
 

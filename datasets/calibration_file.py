@@ -27,8 +27,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.sequence import check_timestamps
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.sequence import check_timestamps
 
 DISTORTION_LENGTHS = (4, 5, 8)
 
@@ -177,7 +177,7 @@ def mono_calibration(calib: CalibrationFile, width: int, height: int, source: Pa
     read from `source`, and the Rectifier that undistorts them (None when they are not distorted
     or `undistort` is False); the undistorted images keep only valid pixels (alpha=0)."""
     from keyplaces.datasets.rectify import undistorter
-    from keyplaces.types import Calibration
+    from keyplaces.core.types import Calibration
 
     calib.check_size(width, height, first_image, source)
     K, distortion, rectifier = calib.K, tuple(calib.distortion), None

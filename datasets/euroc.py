@@ -25,14 +25,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.sequence import Sequence, check_timestamps
+from keyplaces.core.trajectory_io import read_euroc_groundtruth, read_tum_trajectory
+from keyplaces.core.types import Calibration, Frame
 from keyplaces.datasets.association import ground_truth_at_frames
 from keyplaces.datasets.images import check_same_size, read_gray
 from keyplaces.datasets.rectify import Rectifier, stereo_rectification, undistorter
 from keyplaces.datasets.registry import register
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.sequence import Sequence, check_timestamps
-from keyplaces.trajectory_io import read_euroc_groundtruth, read_tum_trajectory
-from keyplaces.types import Calibration, Frame
 
 log = logging.getLogger(__name__)
 

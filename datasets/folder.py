@@ -11,13 +11,13 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.sequence import Sequence, check_timestamps
+from keyplaces.core.types import Frame
 from keyplaces.datasets.calibration_file import (find_calibration, mono_calibration, read_calibration_yaml,
                                                  recorded_camera)
 from keyplaces.datasets.images import read_gray
 from keyplaces.datasets.registry import register
-from keyplaces.errors import DatasetError
-from keyplaces.sequence import Sequence, check_timestamps
-from keyplaces.types import Frame
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 CALIBRATION_NAME = "calibration.yaml"

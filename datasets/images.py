@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from keyplaces.errors import DatasetError
+from keyplaces.core.errors import DatasetError
 
 
 def read_gray(path: str | Path) -> np.ndarray:

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.sequence import Sequence, check_timestamps
+from keyplaces.core.trajectory_io import read_kitti_poses
+from keyplaces.core.types import Calibration, Frame
 from keyplaces.datasets.images import check_same_size, read_gray
 from keyplaces.datasets.registry import register
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.sequence import Sequence, check_timestamps
-from keyplaces.trajectory_io import read_kitti_poses
-from keyplaces.types import Calibration, Frame
 
 CAMERA_PAIRS = (("image_0", "image_1", "P0", "P1"), ("image_2", "image_3", "P2", "P3"))
 

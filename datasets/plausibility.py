@@ -18,7 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from keyplaces.errors import CalibrationError
+from keyplaces.core.errors import CalibrationError
 
 CHECKS = ("distortion", "baseline", "focal")
 BASELINE_RANGE_M = (0.01, 10.0)

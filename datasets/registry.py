@@ -7,9 +7,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.sequence import Sequence, SequenceView
 from keyplaces.datasets.plausibility import accepted_checks, check_calibration
-from keyplaces.errors import DatasetError
-from keyplaces.sequence import Sequence, SequenceView
 
 
 @dataclass(frozen=True)

@@ -30,14 +30,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.sequence import Sequence, check_timestamps
+from keyplaces.core.types import Calibration, Frame
 from keyplaces.datasets.association import associate_nearest
 from keyplaces.datasets.calibration_file import (find_calibration, mono_calibration, read_calibration_yaml,
                                                  recorded_camera)
 from keyplaces.datasets.rectify import Rectifier
 from keyplaces.datasets.registry import register
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.sequence import Sequence, check_timestamps
-from keyplaces.types import Calibration, Frame
 
 log = logging.getLogger(__name__)
 

@@ -25,15 +25,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.sequence import Sequence, check_timestamps
+from keyplaces.core.trajectory_io import read_tum_trajectory
+from keyplaces.core.types import Calibration, Frame
 from keyplaces.datasets.association import associate_nearest, ground_truth_at_frames
 from keyplaces.datasets.calibration_file import CalibrationFile, read_calibration_yaml
 from keyplaces.datasets.images import read_gray, read_image
 from keyplaces.datasets.rectify import undistorter
 from keyplaces.datasets.registry import register
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.sequence import Sequence, check_timestamps
-from keyplaces.trajectory_io import read_tum_trajectory
-from keyplaces.types import Calibration, Frame
 
 log = logging.getLogger(__name__)
 

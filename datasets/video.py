@@ -15,12 +15,12 @@ from pathlib import Path
 
 import cv2
 
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.sequence import Sequence, check_timestamps
+from keyplaces.core.types import Frame
 from keyplaces.datasets.calibration_file import (find_calibration, mono_calibration, read_calibration_yaml,
                                                  recorded_camera)
 from keyplaces.datasets.registry import register
-from keyplaces.errors import DatasetError
-from keyplaces.sequence import Sequence, check_timestamps
-from keyplaces.types import Frame
 
 log = logging.getLogger(__name__)
 

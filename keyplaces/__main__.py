@@ -1,3 +1,3 @@
-from keyplaces.cli import main
+from keyplaces.app.cli import main
 
 main()

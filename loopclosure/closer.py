@@ -23,12 +23,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from keyplaces.core.types import Calibration
 from keyplaces.loopclosure.config import LoopClosureConfig, get_two_view_verifier, get_verifier
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph
 from keyplaces.loopclosure.verification import (INCONSISTENT_WITH_GRAPH, NOT_A_GRAPH_NODE, REMOVED_AFTER_OPTIMISATION,
                                                 TOO_FEW_FEATURES, WEAK_GEOMETRY, KeyframeData, LoopVerifier,
                                                 TwoViewVerifier)
-from keyplaces.types import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ class KeyPlaceEntry:
     """What the map keeps of one key-place.
 
     node_id: its pose-graph node (the representative keyframe's id; a negative id, in no graph, for a
-    representative frame without a pose, keyplaces.system.appearance_keyframe_id). frame_id: the representative
+    representative frame without a pose, keyplaces.mapping.system.appearance_keyframe_id). frame_id: the representative
     frame. keyframe: the representative keyframe's features and 3D points. bag: (1, n_words)
     float64 CSR word counts of the representative keyframe's descriptors in the vocabulary's
     current version (`KeyPlaceMap.requantise` re-indexes them at every vocabulary update).

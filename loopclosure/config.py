@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from keyplaces.config_base import StrictModel
+from keyplaces.core.config_base import StrictModel
 from keyplaces.loopclosure.posegraph import CHI2_6DOF_99, PoseGraph, SparsePoseGraph
 from keyplaces.loopclosure.verification import LoopVerifier, TwoViewVerifier
 
@@ -38,7 +38,7 @@ class LoopClosureConfig(StrictModel):
         description="reject a verified pose whose inliers fix its translation only to a larger standard deviation "
                     "(metres, worst direction, from the PnP information with any one inlier left out); None: no "
                     "bound. A loop is meant to give the relative pose to within 0.5 m (the run's test of a true "
-                    "loop, keyplaces.pipeline.LOOP_TRUE_TRANSLATION_M), and the accepted loops' errors reach 5 "
+                    "loop, keyplaces.app.pipeline.LOOP_TRUE_TRANSLATION_M), and the accepted loops' errors reach 5 "
                     "times this sigma (5.1 on the synthetic worlds: systematic depth errors of far points are not "
                     "in the model), so 5 sigma must fit in it. Weak poses come from a far, narrow patch of inliers "
                     "(sideways translation traded against rotation), or rest on a single near inlier that the "

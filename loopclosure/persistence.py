@@ -1,4 +1,4 @@
-"""Loop closure's state as plain arrays and JSON metadata (for `keyplaces.state`), and back.
+"""Loop closure's state as plain arrays and JSON metadata (for `keyplaces.core.state`), and back.
 
 PoseGraph: the nodes' initial poses, every factor record (odometry and loops with their robust
 kernel and parameter, including loops removed after they entered iSAM2), the prior, and the
@@ -16,10 +16,10 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from keyplaces.core.state import StateArrays, int_or_none, optional_int, pack_csr, pack_ragged
 from keyplaces.loopclosure.closer import KeyPlaceEntry, LoopCandidate, LoopCloser
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph, _FactorRecord, _pose3, _robust_estimator
 from keyplaces.loopclosure.verification import KeyframeData
-from keyplaces.state import StateArrays, int_or_none, optional_int, pack_csr, pack_ragged
 
 DESCRIPTOR_DTYPES = (np.uint8, np.float32)
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from keyplaces.results import atomic_write_text
+from keyplaces.core.atomic_io import atomic_write_text
 
 logger = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from keyplaces.types import Calibration
+from keyplaces.core.types import Calibration
 
 logger = logging.getLogger(__name__)
 
@@ -243,7 +243,7 @@ class LoopVerifier:
     RANSAC took in (a mismatch the loose geometry can absorb) then decides the pose alone while
     making the covariance look small. Leaving each inlier out in turn exposes that: a pose must
     rest on at least two inliers that agree. None: no bound. The default 0.1 m is five standard
-    deviations inside the 0.5 m a true loop may be off (keyplaces.pipeline.LOOP_TRUE_TRANSLATION_M):
+    deviations inside the 0.5 m a true loop may be off (keyplaces.app.pipeline.LOOP_TRUE_TRANSLATION_M):
     on the synthetic worlds the worst accepted loop of each run was 2.2-5.1 times this sigma off
     (the model leaves out systematic depth errors of far points), and under the former 0.25 m two
     loops 0.53 and 0.54 m off (sigma 0.22 and 0.11 m) were accepted.

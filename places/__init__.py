@@ -2,9 +2,9 @@
 
 from keyplaces.places.config import PlacesConfig
 from keyplaces.places.discovery import (
-           PlaceDiscovery,
-           contiguous_classes,
-           make_place_discovery,
+    PlaceDiscovery,
+    contiguous_classes,
+    make_place_discovery,
 )
 from keyplaces.places.keyplace import KeyPlace
 from keyplaces.places.stream import discover_over_stream

@@ -48,8 +48,8 @@ import numpy as np
 import scipy.sparse as sp
 from keyplaces.places.clustering import hdbscan_labels
 from keyplaces.places.config import PlacesConfig
+from keyplaces.places.errors import PlaceInputError
 from keyplaces.places.keyplace import KeyPlace
-from keyplaces.topics.errors import TopicInputError
 from scipy.sparse.csgraph import connected_components
 from sklearn.cluster import DBSCAN
 
@@ -210,15 +210,15 @@ class PlaceDiscovery:
         p_z_d = np.ascontiguousarray(p_z_d, dtype=np.float64)
         doc_ids = np.asarray(doc_ids, dtype=np.int64).ravel()
         if p_z_d.ndim != 2 or p_z_d.shape[0] != doc_ids.size:
-            raise TopicInputError(f"PlaceDiscovery.update: p_z_d has shape {p_z_d.shape} for "
+            raise PlaceInputError(f"PlaceDiscovery.update: p_z_d has shape {p_z_d.shape} for "
                                   f"{doc_ids.size} doc_ids; expected (n_docs, K)")
         if counts is not None and counts.shape[0] != doc_ids.size:
-            raise TopicInputError(f"PlaceDiscovery.update: counts has {counts.shape[0]} rows for "
+            raise PlaceInputError(f"PlaceDiscovery.update: counts has {counts.shape[0]} rows for "
                                   f"{doc_ids.size} documents")
         if doc_ids.size > 1 and not (doc_ids[1:] > doc_ids[:-1]).all():
             frames, times = np.unique(doc_ids, return_counts=True)
             if (times > 1).any():
-                raise TopicInputError(f"PlaceDiscovery.update: doc_ids hold frame {int(frames[times > 1][0])} "
+                raise PlaceInputError(f"PlaceDiscovery.update: doc_ids hold frame {int(frames[times > 1][0])} "
                                       f"{int(times.max())} times; expected each frame once per window")
         window_index = self.n_windows_
         self.n_windows_ += 1

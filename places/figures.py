@@ -13,8 +13,8 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from keyplaces.core.atomic_io import atomic_write_bytes
 from keyplaces.places.discovery import WindowSnapshot
-from keyplaces.results import atomic_write_bytes
 
 NOISE_COLOUR = (0.8, 0.8, 0.8, 1.0)
 REGION_STYLE = dict(facecolor="none", edgecolor="black", hatch="///", linewidth=1.2)

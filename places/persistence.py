@@ -1,4 +1,4 @@
-"""PlaceDiscovery's state as plain arrays and JSON metadata (for `keyplaces.state`), and back.
+"""PlaceDiscovery's state as plain arrays and JSON metadata (for `keyplaces.core.state`), and back.
 
 The selected key-places (members, representative, topic signature, bag of words), the selection
 bookkeeping (members already taken, frame labels at selection and carried by class continuation),
@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from keyplaces.core.state import StateArrays, pack_csr, pack_ragged
 from keyplaces.places.discovery import PlaceDiscovery
 from keyplaces.places.keyplace import KeyPlace
-from keyplaces.state import StateArrays, pack_csr, pack_ragged
 
 
 def keyplaces_state_arrays(keyplaces: list[KeyPlace], name: str = "kp") -> tuple[dict[str, np.ndarray], list]:

@@ -3,6 +3,7 @@ feature tracks and the covisibility graph. `build_front_end(config, calibration,
 
 from __future__ import annotations
 
+from keyplaces.core.types import Calibration, SensorKind
 from keyplaces.slam.bundle_adjustment import LocalBundleAdjuster
 from keyplaces.slam.config import FrontEndConfig
 from keyplaces.slam.covisibility import CovisibilityGraph
@@ -11,7 +12,6 @@ from keyplaces.slam.frontend import STEPS, FrontEnd
 from keyplaces.slam.keyframes import KeyframePolicy
 from keyplaces.slam.stereo import StereoMatcher
 from keyplaces.slam.types import FrameOdometry, KeyframeRecord
-from keyplaces.types import Calibration, SensorKind
 
 __all__ = ["FrontEnd", "FrontEndConfig", "FrameOdometry", "KeyframeRecord", "CovisibilityGraph", "STEPS",
            "build_front_end"]

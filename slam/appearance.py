@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from keyplaces.core.state import StateArrays, pack_ragged
+from keyplaces.core.types import FeatureTrack
 from keyplaces.slam.config import AppearanceConfig
-from keyplaces.state import StateArrays, pack_ragged
-from keyplaces.types import FeatureTrack
 
 
 def mutual_ratio_matches(a: np.ndarray, b: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:

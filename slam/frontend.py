@@ -34,7 +34,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from keyplaces.errors import DatasetError
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.types import Calibration, FeatureTrack, Frame, SensorKind
 from keyplaces.slam.appearance import AppearanceTracker
 from keyplaces.slam.bundle_adjustment import LocalBundleAdjuster
 from keyplaces.slam.config import FrontEndConfig
@@ -47,7 +48,6 @@ from keyplaces.slam.stereo import DepthMeasurements, StereoMatcher, depth_from_r
 from keyplaces.slam.stereo_offset import DisparityOffsetEstimator
 from keyplaces.slam.tracking import Matches, estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
 from keyplaces.slam.types import FrameOdometry, KeyframeRecord
-from keyplaces.types import Calibration, FeatureTrack, Frame, SensorKind
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from keyplaces.types import FeatureTrack
+from keyplaces.core.types import FeatureTrack
 
 
 class Landmark:

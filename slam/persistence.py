@@ -1,4 +1,4 @@
-"""The front end's state as plain arrays and JSON metadata (for `keyplaces.state`), and back.
+"""The front end's state as plain arrays and JSON metadata (for `keyplaces.core.state`), and back.
 
 Everything a FrontEnd learns while it runs: keyframe records, landmarks with their open tracks,
 the covisibility graph, the bundle-adjustment window, the motion model, the left images of the
@@ -14,12 +14,12 @@ from collections import defaultdict
 
 import numpy as np
 
+from keyplaces.core.state import StateArrays, int_or_none, optional_int, pack_ragged
+from keyplaces.core.types import Frame
 from keyplaces.slam.features import Features
 from keyplaces.slam.frontend import FrontEnd
 from keyplaces.slam.landmarks import Landmark
 from keyplaces.slam.types import KeyframeRecord
-from keyplaces.state import StateArrays, int_or_none, optional_int, pack_ragged
-from keyplaces.types import Frame
 
 DESCRIPTOR_DTYPES = (np.uint8, np.float32)
 

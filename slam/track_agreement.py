@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from keyplaces.types import FeatureTrack
+from keyplaces.core.types import FeatureTrack
 
 
 @dataclass

@@ -6,12 +6,13 @@ import pytest
 import scipy.sparse as sp
 from sklearn.metrics import adjusted_rand_score
 
-from keyplaces.config import load_config
+from keyplaces.core.errors import ConfigError, StateFileError
+from keyplaces.core.types import VocabularyUpdate
 from keyplaces.datasets import open_sequence
-from keyplaces.errors import ConfigError, StateFileError
-from keyplaces.system import build_mapping_system
+from keyplaces.mapping.config import load_config
+from keyplaces.mapping.map_state import save_mapping_system
+from keyplaces.mapping.system import build_mapping_system
 from keyplaces.topics.lda import SlidingWindowLDA
-from keyplaces.types import VocabularyUpdate
 from keyplaces.vocab import KMeansVocabulary, OnlineVocabulary
 
 pytestmark = pytest.mark.slow  # a whole system run in the module's fixture
@@ -72,7 +73,7 @@ def test_lda_topics_run_through_the_system(lda_system):
 
 def test_a_map_of_a_baseline_is_refused_with_a_clear_error(lda_system, tmp_path):
     with pytest.raises(ConfigError, match="topics.model 'lda'"):
-        lda_system.save(tmp_path / "map.kpmap")
+        save_mapping_system(lda_system, tmp_path / "map.kpmap")
 
 
 def planted_two_topic_stream(n_docs: int, rng: np.random.Generator) -> tuple[sp.csr_matrix, np.ndarray]:

@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from keyplaces.bench import (CONFIGURATIONS, availability, comparable, fixed_interval_frames, nearest_selected_labels,
-                             over_world_seeds, plan_jobs, resolve_configurations, run_bench, selection_coverage,
-                             selection_figures, sequence_label, with_world_seeds, world_seed)
-from keyplaces.errors import ConfigError
+from keyplaces.app.bench import (CONFIGURATIONS, availability, comparable, fixed_interval_frames, nearest_selected_labels,
+                                 over_world_seeds, plan_jobs, resolve_configurations, run_bench, selection_coverage,
+                                 selection_figures, sequence_label, with_world_seeds, world_seed)
+from keyplaces.core.errors import ConfigError
 
 
 def straight_line(n, step_m=1.0):

@@ -4,8 +4,8 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from keyplaces.core.errors import CalibrationError, DatasetError
 from keyplaces.datasets.calibration_file import parse_calibration_yaml, read_calibration_yaml
-from keyplaces.errors import CalibrationError, DatasetError
 
 finite = st.floats(-1e4, 1e4, allow_nan=False)
 positive = st.floats(1e-3, 1e4, allow_nan=False)

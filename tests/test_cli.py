@@ -5,7 +5,7 @@ import sys
 import numpy as np
 from test_kitti import make_kitti
 
-from keyplaces.trajectory_io import read_tum_trajectory
+from keyplaces.core.trajectory_io import read_tum_trajectory
 
 
 def keyplaces(*args, cwd=None):

@@ -15,10 +15,10 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
-from keyplaces.cli import app
+from keyplaces.app.cli import app
+from keyplaces.app.pipeline import no_keyplace_reason
+from keyplaces.core.atomic_io import atomic_write_bytes
 from keyplaces.evaluation.report import evaluation_table, run_summary_table
-from keyplaces.pipeline import no_keyplace_reason
-from keyplaces.results import atomic_write_bytes
 
 
 def keyplaces(*args, umask=0o022):
@@ -124,8 +124,8 @@ def test_the_reason_for_no_key_place_names_the_stage_that_stopped():
 
 @pytest.mark.slow
 def test_a_run_without_key_places_says_why_in_its_summary(image_folder, tmp_path):
-    from keyplaces.config import config_from_dict
-    from keyplaces.pipeline import Pipeline
+    from keyplaces.mapping.config import config_from_dict
+    from keyplaces.app.pipeline import Pipeline
 
     folder, calib = image_folder
     config = config_from_dict({"dataset": {"calibration": str(calib)}, "topics": {"window": 20, "fold_in": 10},
@@ -214,10 +214,10 @@ def test_a_loop_rejected_by_the_graph_has_a_category_and_its_figure_apart():
 WARM_UP_CHECK = """
 import json, sys
 import numba
-import keyplaces.pipeline as pipeline
+import keyplaces.app.pipeline as pipeline
 import keyplaces.places.clustering as clustering
 import keyplaces.topics.kernels as kernels
-from keyplaces.config import config_from_dict
+from keyplaces.mapping.config import config_from_dict
 
 def compiled():
     return {f"{m.__name__}.{n}": len(f.signatures) for m in (kernels, clustering) for n, f in vars(m).items()
@@ -258,7 +258,7 @@ def test_the_system_keeps_windows_evenly_spaced_over_the_whole_run():
 
     from keyplaces.places.discovery import WindowSnapshot
     from keyplaces.places.figures import evenly_chosen
-    from keyplaces.system import MappingSystem
+    from keyplaces.mapping.system import MappingSystem
 
     current = {"window": 0}
     discovery = SimpleNamespace(window_snapshot=lambda: WindowSnapshot(current["window"], np.arange(3),
@@ -280,7 +280,7 @@ def test_the_system_keeps_windows_evenly_spaced_over_the_whole_run():
 def test_keyplace_captions_carry_the_place_group():
     from types import SimpleNamespace
 
-    from keyplaces.pipeline import keyplace_captions
+    from keyplaces.app.pipeline import keyplace_captions
 
     records = [SimpleNamespace(keyplace=SimpleNamespace(id=i, representative_id=f))
                for i, f in enumerate((12, 80, 612))]

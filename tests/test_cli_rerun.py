@@ -8,11 +8,11 @@ import os
 import pytest
 from typer.testing import CliRunner
 
-from keyplaces.cli import app
-from keyplaces.config import config_from_dict
-from keyplaces.errors import ConfigError, DatasetError
+from keyplaces.app.cli import app
+from keyplaces.app.pipeline import Pipeline
+from keyplaces.core.errors import ConfigError, DatasetError
 from keyplaces.evaluation.results_folder import evaluate_results_folder
-from keyplaces.pipeline import Pipeline
+from keyplaces.mapping.config import config_from_dict
 
 TINY = {"frontend": {"features": {"n_features": 300}}, "topics": {"window": 40, "fold_in": 10}}
 # HDBSCAN's smallest cluster larger than the window: every document is noise, no key-place
@@ -119,7 +119,7 @@ def test_resume_continues_its_own_folder_with_the_selection_given_now(kitti_clip
 
 
 def test_the_folder_rule_on_its_own(tmp_path):
-    from keyplaces.results import prepare_results_folder, replace_run_files
+    from keyplaces.app.run_folder import prepare_results_folder, replace_run_files
 
     fresh = tmp_path / "new"
     assert prepare_results_folder(fresh, False, None) == fresh and fresh.is_dir()

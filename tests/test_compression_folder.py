@@ -8,11 +8,11 @@ import scipy.sparse as sp
 from test_cli import assert_user_error, keyplaces
 from test_map_compression import PLACE_LENGTHS, place_frame_words, place_route
 
-from keyplaces.errors import StateFileError
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.trajectory_io import format_kitti_poses, format_tum_trajectory
 from keyplaces.evaluation import EvaluationError
 from keyplaces.evaluation.compression_folder import evaluate_compression, read_loop_ground_truth
 from keyplaces.evaluation.frame_words import read_frame_words, write_frame_words
-from keyplaces.trajectory_io import format_kitti_poses, format_tum_trajectory
 
 
 def planted_folder(path, with_words=True, gt="kitti"):
@@ -119,8 +119,8 @@ def test_a_sequence_without_revisits_writes_the_note_and_no_figure(tmp_path):
 def test_frame_words_of_a_run_hold_every_frame_in_the_final_vocabulary(tmp_path):
     """A short synthetic run with --keep-descriptors: one bag per frame in the final vocabulary, the
     key-places of the map with their members; without the option nothing is kept."""
-    from keyplaces.config import load_config
-    from keyplaces.pipeline import Pipeline
+    from keyplaces.mapping.config import load_config
+    from keyplaces.app.pipeline import Pipeline
 
     config = load_config(overrides={"dataset": {"format": "synthetic", "limit": 80},
                                     "synthetic": {"width": 160, "height": 120}})
@@ -144,7 +144,7 @@ def test_frame_words_of_a_run_hold_every_frame_in_the_final_vocabulary(tmp_path)
 def test_report_shows_the_compression_figure_and_table(tmp_path):
     from test_report import decoded_images, parse
 
-    from keyplaces.report import build_report
+    from keyplaces.app.report import build_report
 
     planted_folder(tmp_path / "run")
     (tmp_path / "run" / "summary.json").write_text('{"frames": 240}\n')
@@ -160,7 +160,7 @@ def test_report_shows_the_compression_figure_and_table(tmp_path):
 
 
 def test_bench_columns_are_the_key_place_and_segment_maps_figures(tmp_path):
-    from keyplaces.bench import COLUMNS, compression_columns
+    from keyplaces.app.bench import COLUMNS, compression_columns
 
     planted_folder(tmp_path / "run")
     columns = compression_columns(tmp_path / "run")

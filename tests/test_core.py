@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.sequence import Sequence, SequenceView, check_timestamps
-from keyplaces.types import Calibration, Frame, SensorKind
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.sequence import Sequence, SequenceView, check_timestamps
+from keyplaces.core.types import Calibration, Frame, SensorKind
 
 
 def test_calibration_kinds_and_matrix():

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from keyplaces.core.errors import DatasetError
 from keyplaces.datasets import detect_format
-from keyplaces.errors import DatasetError
 from test_euroc import make_euroc
 from test_folder_video import make_folder, make_video
 from test_kitti import make_kitti

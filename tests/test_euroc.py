@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 import yaml
 
+from keyplaces.core.errors import CalibrationError, DatasetError
+from keyplaces.core.trajectory_io import read_tum_trajectory
 from keyplaces.datasets import detect_format, open_sequence
 from keyplaces.datasets.images import read_gray
-from keyplaces.errors import CalibrationError, DatasetError
-from keyplaces.trajectory_io import read_tum_trajectory
 
 from conftest import shared_path
 

@@ -9,10 +9,10 @@ import pytest
 from conftest import shared_path
 from scipy.spatial.transform import Rotation
 
+from keyplaces.core.atomic_io import atomic_write_text, write_json
+from keyplaces.core.trajectory_io import format_kitti_poses, format_tum_trajectory
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.evaluation.results_folder import evaluate_results_folder
-from keyplaces.results import atomic_write_text, write_json
-from keyplaces.trajectory_io import format_kitti_poses, format_tum_trajectory
 
 
 def moved(poses: np.ndarray, scale: float = 1.0, seed: int = 0) -> np.ndarray:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
+from keyplaces.core.trajectory_io import read_kitti_poses
 from keyplaces.evaluation import absolute_trajectory_error, kitti_odometry_error, relative_pose_error
-from keyplaces.trajectory_io import read_kitti_poses
 
 evo_metrics = pytest.importorskip("evo.core.metrics", reason="evo not installed (pip install evo)")
 evo_files = pytest.importorskip("evo.tools.file_interface")

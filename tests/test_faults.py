@@ -17,10 +17,10 @@ import pytest
 from test_kitti import make_kitti
 from typer.testing import CliRunner
 
-import keyplaces.results
-from keyplaces.cli import app
-from keyplaces.results import atomic_write_text, write_json
-from keyplaces.trajectory_io import format_kitti_poses, format_tum_trajectory
+import keyplaces.core.atomic_io
+from keyplaces.app.cli import app
+from keyplaces.core.atomic_io import atomic_write_text, write_json
+from keyplaces.core.trajectory_io import format_kitti_poses, format_tum_trajectory
 
 
 def cli(*args) -> "CliRunner.Result":
@@ -217,7 +217,7 @@ def read_only_folder(monkeypatch):
     def refuse(*args, dir=None, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied", str(dir) + "/.tmp-file")
 
-    return lambda: monkeypatch.setattr(keyplaces.results.tempfile, "mkstemp", refuse)
+    return lambda: monkeypatch.setattr(keyplaces.core.atomic_io.tempfile, "mkstemp", refuse)
 
 
 def test_out_read_only(tmp_path, read_only_folder):
@@ -311,7 +311,7 @@ def test_sigterm_unwinds_so_temporary_folders_go(tmp_path):
     import os
     import signal
 
-    from keyplaces.cli import _exit_on_sigterm
+    from keyplaces.app.cli import _exit_on_sigterm
 
     previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:

@@ -20,9 +20,9 @@ import pytest
 from test_faults import assert_user_error, cli
 from test_kitti import make_kitti
 
-from keyplaces.errors import StateFileError
-from keyplaces.state import FORMAT_NAME, read_state, write_state
-from keyplaces.system import MappingSystem
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.state import FORMAT_NAME, read_state, write_state
+from keyplaces.mapping.map_state import load_mapping_system, save_mapping_system
 
 N = 6
 P0, P1 = "P0: 100 0 20 0 0 100 15 0 0 0 1 0", "P1: 100 0 20 -50 0 100 15 0 0 0 1 0"
@@ -94,12 +94,12 @@ def test_resume_refuses_other_timestamps(saved, tmp_path):
 
 def test_a_map_without_a_data_source_still_resumes_with_a_warning(saved, tmp_path, caplog):
     from keyplaces.datasets import open_sequence
-    from keyplaces.map_state import check_resume_data
+    from keyplaces.mapping.map_state import check_resume_data
 
     header, arrays = read_state(saved["map"])
     header = {k: v for k, v in header.items() if k not in ("source", "format", "format_version")}
     old = write_state(tmp_path / "old.kpmap", header, arrays.arrays)
-    with caplog.at_level("WARNING", logger="keyplaces.map_state"):
+    with caplog.at_level("WARNING", logger="keyplaces.mapping.map_state"):
         check_resume_data(header, open_sequence(saved["seq"]), old)
     assert "records no data source" in caplog.text and "only its calibration was checked" in caplog.text
     other = copy_of(saved, tmp_path / "fx", calib=f"{P0.replace('100 0 20', '120 0 20', 1)}\n{P1}\n")
@@ -141,7 +141,7 @@ def test_a_zip_bomb_is_refused_before_inflating(tmp_path, no_array_read):
                              "would take 256.0 MiB once read", "refused before reading")
     assert "MemoryError" not in line
     with pytest.raises(StateFileError, match="bomb.kpmap: its arrays would take"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
 
 
 def test_a_forged_array_header_is_refused_without_allocating(tmp_path, no_array_read):
@@ -180,7 +180,7 @@ def test_a_bad_embedded_vocabulary_names_the_map_file(saved, tmp_path):
     header = {k: v for k, v in header.items() if k not in ("format", "format_version")}
     path = write_state(tmp_path / "vocab.kpmap", header, values)
     with pytest.raises(StateFileError) as info:
-        MappingSystem.load(path)
+        load_mapping_system(path)
     message = str(info.value)
     assert message.startswith(f"{path} (its embedded vocabulary): ")
     assert tempfile.gettempdir() + "/tmp" not in message.replace(str(tmp_path), "")
@@ -192,6 +192,6 @@ def test_saving_and_loading_a_map_makes_no_temporary_folder(saved, tmp_path, mon
         raise AssertionError("a temporary folder was made")
 
     monkeypatch.setattr(tempfile, "mkdtemp", refuse)
-    system = MappingSystem.load(saved["map"])
-    system.save(tmp_path / "again.kpmap")
-    assert MappingSystem.load(tmp_path / "again.kpmap").last_frame == 2
+    system = load_mapping_system(saved["map"])
+    save_mapping_system(system, tmp_path / "again.kpmap")
+    assert load_mapping_system(tmp_path / "again.kpmap").last_frame == 2

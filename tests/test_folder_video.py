@@ -2,8 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
+from keyplaces.core.errors import CalibrationError, DatasetError
 from keyplaces.datasets import detect_format, open_sequence
-from keyplaces.errors import CalibrationError, DatasetError
 
 CALIB = "fx: 50\nfy: 52\ncx: 31.5\ncy: 23.5\nrate_hz: 10\n"
 
@@ -136,8 +136,8 @@ def test_empty_folder_named_as_images(tmp_path):
 
 
 def test_a_still_mono_camera_runs_to_the_end_and_says_why_nothing_was_mapped(tmp_path, caplog):
-    from keyplaces.config import load_config
-    from keyplaces.pipeline import Pipeline
+    from keyplaces.mapping.config import load_config
+    from keyplaces.app.pipeline import Pipeline
 
     root = tmp_path / "still"
     root.mkdir()

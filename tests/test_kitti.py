@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
+from keyplaces.core.errors import CalibrationError, DatasetError
 from keyplaces.datasets import detect_format, open_sequence
-from keyplaces.errors import CalibrationError, DatasetError
 
 from conftest import shared_path
 

@@ -5,12 +5,12 @@ import pytest
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
+from keyplaces.core.types import Calibration
 from keyplaces.loopclosure.closer import KeyPlaceEntry, get_loop_closer
 from keyplaces.loopclosure.config import LoopClosureConfig
-from keyplaces.loopclosure.posegraph import PoseGraph
 from keyplaces.loopclosure.persistence import _candidate_fields
+from keyplaces.loopclosure.posegraph import PoseGraph
 from keyplaces.loopclosure.verification import WEAK_GEOMETRY, KeyframeData
-from keyplaces.types import Calibration
 
 CAL = Calibration(fx=400.0, fy=400.0, cx=320.0, cy=240.0, width=640, height=480, baseline_m=0.12)
 N_WORDS = 400

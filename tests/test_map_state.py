@@ -17,14 +17,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from keyplaces.cli import app
-from keyplaces.config import load_config
+from keyplaces.app.cli import app
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.state import FORMAT_VERSION, read_state, write_state
 from keyplaces.datasets import open_sequence
-from keyplaces.errors import StateFileError
 from keyplaces.loopclosure.persistence import pose_graph_state_arrays, restore_pose_graph
 from keyplaces.loopclosure.posegraph import PoseGraph
-from keyplaces.state import FORMAT_VERSION, read_state, write_state
-from keyplaces.system import MappingSystem, build_mapping_system
+from keyplaces.mapping.config import load_config
+from keyplaces.mapping.map_state import load_mapping_system, save_mapping_system
+from keyplaces.mapping.system import MappingSystem, build_mapping_system
 
 N_FRAMES = 80
 SAVE_AT = (20, 35, 62)  # frames processed when the map is saved
@@ -56,12 +57,12 @@ def run(tmp_path_factory):
     for i in range(len(seq)):
         system.process(seq[i])
         if i + 1 in SAVE_AT:
-            maps[i + 1] = system.save(folder / f"at{i + 1}.kpmap")
+            maps[i + 1] = save_mapping_system(system, folder / f"at{i + 1}.kpmap")
     return {"seq": seq, "maps": maps, "outcome": _outcome(system), "folder": folder}
 
 
 def _continue(path: Path, seq) -> dict:
-    system = MappingSystem.load(path)
+    system = load_mapping_system(path)
     for i in range(system.last_frame + 1, len(seq)):
         system.process(seq[i])
     return _outcome(system)
@@ -142,7 +143,7 @@ def test_truncated_file(run, tmp_path):
     path = tmp_path / "truncated.kpmap"
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(StateFileError, match="truncated.kpmap"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
 
 
 def test_foreign_files(run, tmp_path):
@@ -150,14 +151,14 @@ def test_foreign_files(run, tmp_path):
     with path.open("wb") as handle:
         np.savez(handle, header=np.frombuffer(json.dumps({"format": "something-else"}).encode(), np.uint8))
     with pytest.raises(StateFileError, match=r"foreign\.kpmap.*'something-else' is not 'keyplaces-map'"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
     with path.open("wb") as handle:
         np.savez(handle, x=np.zeros(3))
     with pytest.raises(StateFileError, match=r"foreign\.kpmap.*no header"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
     path.write_text("not a zip at all\n")
     with pytest.raises(StateFileError, match="foreign.kpmap"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
 
 
 def _rewrite(source: Path, target: Path, header_change=None, array_change=None) -> Path:
@@ -186,7 +187,7 @@ def _rewrite(source: Path, target: Path, header_change=None, array_change=None) 
 def test_newer_format_version(run, tmp_path):
     path = _rewrite(run["maps"][20], tmp_path / "newer.kpmap", header_change=lambda h: h.update(format_version=99))
     with pytest.raises(StateFileError, match=r"newer\.kpmap: format version 99 is newer"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
 
 
 def test_wrong_dtype_and_shape(run, tmp_path):
@@ -195,14 +196,14 @@ def test_wrong_dtype_and_shape(run, tmp_path):
 
     path = _rewrite(run["maps"][20], tmp_path / "dtype.kpmap", array_change=to_float32)
     with pytest.raises(StateFileError, match=r"dtype\.kpmap: array 'frontend/kf_T_w_c' has dtype float32"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
 
     def drop_a_row(values):
         values["topics/p_z_d"] = values["topics/p_z_d"][1:]
 
     path = _rewrite(run["maps"][20], tmp_path / "shape.kpmap", array_change=drop_a_row)
     with pytest.raises(StateFileError, match=r"shape\.kpmap: array 'topics/p_z_d' has shape"):
-        MappingSystem.load(path)
+        load_mapping_system(path)
 
 
 def test_the_file_holds_no_pickle(run):

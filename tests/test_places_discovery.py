@@ -10,8 +10,9 @@ from keyplaces.places import (
     discover_over_stream,
     make_place_discovery,
 )
+from keyplaces.places.errors import PlaceInputError
 from keyplaces.places.keyplace import KeyPlace
-from keyplaces.topics import IncrementalPLSI, TopicInputError
+from keyplaces.topics import IncrementalPLSI
 from keyplaces.topics.planted import planted_place_stream
 from sklearn.metrics import adjusted_rand_score
 
@@ -116,11 +117,11 @@ def test_a_stream_shorter_than_one_fold_in_still_yields_its_places():
 
 
 def test_malformed_input_is_named():
-    with pytest.raises(TopicInputError, match="p_z_d has shape"):
+    with pytest.raises(PlaceInputError, match="p_z_d has shape"):
         PlaceDiscovery().update(np.ones((4, 3)), [0, 1, 2], 0)
-    with pytest.raises(TopicInputError, match="counts has"):
+    with pytest.raises(PlaceInputError, match="counts has"):
         PlaceDiscovery().update(np.ones((3, 3)) / 3, [0, 1, 2], 0, counts=sp.csr_matrix((2, 5)))
-    with pytest.raises(TopicInputError, match="frame 7 2 times"):
+    with pytest.raises(PlaceInputError, match="frame 7 2 times"):
         PlaceDiscovery().update(np.ones((3, 3)) / 3, [7, 9, 7], 0)
     PlaceDiscovery().update(np.ones((3, 3)) / 3, [9, 7, 8], 0)  # distinct but unordered: accepted
 

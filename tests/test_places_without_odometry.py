@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from conftest import link_distances_m, revisit_linking, shared_path
-from keyplaces.config import load_config
+from keyplaces.core.types import Frame
 from keyplaces.datasets.registry import open_sequence
 from keyplaces.datasets.synthetic.config import SyntheticConfig
 from keyplaces.datasets.synthetic.sequence import SyntheticSequence
-from keyplaces.system import MappingSystem, build_mapping_system
-from keyplaces.types import Frame
+from keyplaces.mapping.config import load_config
+from keyplaces.mapping.system import MappingSystem, build_mapping_system
 
 
 def run(sequence, mono: bool) -> MappingSystem:

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from test_report_eval import write_results_folder
 
-from keyplaces.figures import write_png
-from keyplaces.report import build_report, topic_update_times
+from keyplaces.app.figures import write_png
+from keyplaces.app.report import build_report, topic_update_times
 
 
 class Page(HTMLParser):
@@ -134,8 +134,8 @@ def test_report_renders_in_headless_chromium(tmp_path):
 
 @pytest.mark.slow
 def test_report_of_a_tiny_synthetic_run_renders_in_chromium(tmp_path):
-    from keyplaces.config import config_from_dict
-    from keyplaces.pipeline import Pipeline
+    from keyplaces.mapping.config import config_from_dict
+    from keyplaces.app.pipeline import Pipeline
 
     config = config_from_dict({"dataset": {"format": "synthetic"}, "frontend": {"features": {"n_features": 300}},
                                "synthetic": {"width": 160, "height": 120, "frames": 40},
@@ -162,7 +162,7 @@ def test_report_command_writes_the_page_and_reports_a_folder_that_is_not_a_run(t
 
 
 def test_the_top_view_drops_the_axis_the_path_hardly_moves_along():
-    from keyplaces.report import plan_axes
+    from keyplaces.app.report import plan_axes
 
     walk = np.random.default_rng(1).normal(size=(50, 3)).cumsum(axis=0)
     kitti_like, z_up = walk * [1.0, 0.01, 1.0], walk * [1.0, 1.0, 0.01]

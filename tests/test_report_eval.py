@@ -10,11 +10,11 @@ import pytest
 import yaml
 from rich.console import Console
 
-from keyplaces.config import KeyplacesConfig, load_config
+from keyplaces.core.atomic_io import atomic_write_text, write_json
+from keyplaces.core.trajectory_io import format_kitti_poses, format_tum_trajectory
 from keyplaces.evaluation.report import run_figures_table, run_summary_table
 from keyplaces.evaluation.results_folder import evaluate_results_folder
-from keyplaces.results import atomic_write_text, write_json
-from keyplaces.trajectory_io import format_kitti_poses, format_tum_trajectory
+from keyplaces.mapping.config import KeyplacesConfig, load_config
 
 LAP = 100
 
@@ -128,7 +128,7 @@ def test_config_dump_is_the_documented_defaults_and_loads_back(tmp_path):
 
 
 def test_timestamped_results_folders_and_the_latest_link(tmp_path):
-    from keyplaces.cli import link_latest, timestamped_results_dir
+    from keyplaces.app.cli import link_latest, timestamped_results_dir
 
     first = timestamped_results_dir(tmp_path / "results")
     first.mkdir(parents=True)

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from keyplaces.errors import ConfigError
-from keyplaces.liveview import LiveView
+from keyplaces.app.liveview import LiveView
+from keyplaces.core.errors import ConfigError
 
 
 def test_a_disabled_live_view_does_nothing_and_needs_no_rerun(monkeypatch):
@@ -53,7 +53,7 @@ def test_the_pipeline_hook_logs_new_keyplaces_and_loops_once(tmp_path):
     from types import SimpleNamespace as NS
 
     from keyplaces.loopclosure.closer import LoopCandidate
-    from keyplaces.types import Calibration, Frame
+    from keyplaces.core.types import Calibration, Frame
 
     view = LiveView(enabled=True, sink=str(tmp_path / "hook.rrd"))
     logged = {"keyplaces": [], "loops": []}

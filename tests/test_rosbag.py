@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
+from keyplaces.core.errors import CalibrationError, DatasetError
 from keyplaces.datasets import detect_format, open_sequence
-from keyplaces.errors import CalibrationError, DatasetError
 
 import cv2
 

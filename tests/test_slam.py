@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from keyplaces.errors import DatasetError
+from keyplaces.core.errors import DatasetError
 from keyplaces.evaluation import absolute_trajectory_error
 from keyplaces.slam import CovisibilityGraph, FrontEndConfig, build_front_end
 from keyplaces.slam.geometry import invert

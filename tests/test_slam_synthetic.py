@@ -8,10 +8,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from keyplaces.core.types import Calibration, FeatureTrack, SensorKind
 from keyplaces.evaluation import absolute_trajectory_error, kitti_odometry_error
 from keyplaces.slam import FrontEndConfig, build_front_end
 from keyplaces.slam.track_agreement import score_tracks
-from keyplaces.types import Calibration, FeatureTrack, SensorKind
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from conftest import sampson_errors
 
+from keyplaces.core.errors import ConfigError
+from keyplaces.core.types import SensorKind
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import SyntheticConfig, SyntheticSequence
-from keyplaces.errors import ConfigError
-from keyplaces.types import SensorKind
 
 
 def small(**options) -> SyntheticSequence:

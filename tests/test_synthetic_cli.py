@@ -3,7 +3,7 @@
 import numpy as np
 from typer.testing import CliRunner
 
-from keyplaces.cli import app
+from keyplaces.app.cli import app
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import SyntheticConfig, SyntheticSequence
 

@@ -6,10 +6,10 @@ import pytest
 from conftest import sampson_errors, shared_path
 from scipy.spatial import cKDTree
 
+from keyplaces.core.errors import ConfigError, DatasetError, KeyplacesError
+from keyplaces.core.trajectory_io import read_kitti_poses
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import SyntheticConfig, SyntheticSequence
-from keyplaces.errors import ConfigError, DatasetError, KeyplacesError
-from keyplaces.trajectory_io import read_kitti_poses
 
 
 def kitti06(**options) -> SyntheticSequence:

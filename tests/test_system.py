@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from sklearn.metrics import adjusted_rand_score, homogeneity_completeness_v_measure
 
-from keyplaces.config import load_config
+from keyplaces.app.pipeline import Pipeline
 from keyplaces.datasets.synthetic.config import SyntheticConfig
 from keyplaces.datasets.synthetic.sequence import SyntheticSequence
-from keyplaces.pipeline import Pipeline
+from keyplaces.mapping.config import load_config
 
 pytestmark = pytest.mark.slow  # a whole system run in the module's fixture
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from keyplaces.config import load_config
 from keyplaces.datasets import open_sequence
-from keyplaces.system import build_mapping_system
+from keyplaces.mapping.config import load_config
+from keyplaces.mapping.system import build_mapping_system
 from keyplaces.topics import IncrementalPLSI
 from keyplaces.topics.errors import TopicInputError
 

@@ -19,10 +19,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from keyplaces.config import load_config
 from keyplaces.datasets import open_sequence
 from keyplaces.evaluation import absolute_trajectory_error
-from keyplaces.system import build_mapping_system
+from keyplaces.mapping.config import load_config
+from keyplaces.mapping.system import build_mapping_system
 
 pytestmark = pytest.mark.slow
 

@@ -14,7 +14,7 @@ from keyplaces.topics.metrics import match_topics, topic_identity_stability
 from keyplaces.topics.planted import planted_corpus, planted_place_stream
 from keyplaces.topics.plsi import random_start
 
-from keyplaces.types import VocabularyUpdate
+from keyplaces.core.types import VocabularyUpdate
 
 
 @pytest.fixture(scope="module")
@@ -297,7 +297,7 @@ def test_step_4_old_block_from_the_kept_e_step_equals_its_staying_documents_shar
 def test_saved_and_reloaded_model_continues_bit_for_bit(stream, tmp_path, remap):
     # The state holds step 4's kept E-step, including the vocabulary remap composed since it ran
     # (the case a map file resumed between a vocabulary update and the next fold-in hits).
-    from keyplaces.state import read_state, write_state
+    from keyplaces.core.state import read_state, write_state
     from keyplaces.topics.persistence import restore_topic_model, topic_model_state_arrays
 
     n_words = stream.X.shape[1]

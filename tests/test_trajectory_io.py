@@ -3,10 +3,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from keyplaces.errors import DatasetError
-from keyplaces.results import write_trajectories
-from keyplaces.trajectory_io import (format_kitti_poses, format_tum_trajectory, read_kitti_poses, read_trajectory,
-                                     read_tum_trajectory)
+from keyplaces.core.atomic_io import write_trajectories
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.trajectory_io import (format_kitti_poses, format_tum_trajectory, read_kitti_poses, read_trajectory,
+                                          read_tum_trajectory)
 
 
 def random_poses(seed, n):

@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pytest
 
+from keyplaces.core.errors import CalibrationError, DatasetError
 from keyplaces.datasets import detect_format, open_sequence
 from keyplaces.datasets.tum import TUM_INTRINSICS, tum_camera_from_name
-from keyplaces.errors import CalibrationError, DatasetError
 
 
 def make_tum(root, n=5, depth_offset=0.004, size=(640, 480), rgb_times=None, gt=True, calibration=None):

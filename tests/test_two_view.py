@@ -4,6 +4,7 @@ tracks of the front end, on planted views with known correspondences."""
 import numpy as np
 import pytest
 
+from keyplaces.core.types import Calibration
 from keyplaces.loopclosure.verification import (
     LOW_INLIER_RATIO,
     NARROW_INLIERS,
@@ -15,7 +16,6 @@ from keyplaces.loopclosure.verification import (
 )
 from keyplaces.slam.appearance import AppearanceTracker
 from keyplaces.slam.config import AppearanceConfig
-from keyplaces.types import Calibration
 
 W, H = 640, 480
 CAMERA = Calibration(fx=500.0, fy=500.0, cx=319.5, cy=239.5, width=W, height=H)

@@ -5,6 +5,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from keyplaces.core.types import Calibration
 from keyplaces.loopclosure.verification import (
     ACCEPTED,
     PNP_FAILED,
@@ -21,7 +22,6 @@ from keyplaces.loopclosure.verification import (
     translation_sigma,
     verify_loop,
 )
-from keyplaces.types import Calibration
 
 CALIB = Calibration(fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
 

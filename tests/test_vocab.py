@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from keyplaces.errors import StateFileError
-from keyplaces.types import FeatureTrack
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.types import FeatureTrack
 from keyplaces.vocab import DescriptorError, KMeansVocabulary, VocabularyConfig, build_vocabulary
 from keyplaces.vocab.bow import (
     cosine_similarity,
@@ -19,6 +19,7 @@ from keyplaces.vocab.bow import (
     stack_bags,
     tfidf,
 )
+from keyplaces.vocab.persistence import load_vocabulary, save_vocabulary
 
 DIM = 128
 
@@ -96,8 +97,8 @@ def test_gamma_maps_old_bags_onto_requantised_bags():
 
 def test_save_load_gives_identical_quantisation(world, tmp_path):
     _, _, tracks, _, vocab = world
-    path = vocab.save(tmp_path / "vocab")
-    loaded = type(vocab).load(path)
+    path = save_vocabulary(vocab, tmp_path / "vocab")
+    loaded = load_vocabulary(path)
     probe = np.concatenate([t.descriptors for t in tracks[:300]])
     np.testing.assert_array_equal(loaded.quantize(probe), vocab.quantize(probe))
     ids, matched = loaded.quantize(probe, return_matched=True)
@@ -113,7 +114,7 @@ def test_save_load_keeps_the_gathered_orb_tracks(tmp_path):
                              rng.integers(0, 256, (3, 32), dtype=np.uint8)) for t in range(40)]
     vocab = build_vocabulary(VocabularyConfig(), "orb", seed=0).add_tracks(tracks(0)).add_tracks(tracks(100))
     assert vocab.n_pending_tracks == 40
-    loaded = type(vocab).load(vocab.save(tmp_path / "orb"))
+    loaded = load_vocabulary(save_vocabulary(vocab, tmp_path / "orb"))
     assert loaded.n_pending_tracks == 40
     for a, b in zip(loaded.pending_, vocab.pending_):
         np.testing.assert_array_equal(a, b)
@@ -123,7 +124,7 @@ def test_save_load_keeps_the_gathered_orb_tracks(tmp_path):
 
 def test_bad_state_files_raise_state_file_error(world, tmp_path):
     vocab = world[4]
-    path = vocab.save(tmp_path / "vocab.npz")
+    path = save_vocabulary(vocab, tmp_path / "vocab.npz")
     truncated = tmp_path / "truncated.npz"
     truncated.write_bytes(path.read_bytes()[:2000])
     foreign = tmp_path / "foreign.npz"
@@ -133,7 +134,7 @@ def test_bad_state_files_raise_state_file_error(world, tmp_path):
     np.savez(newer, header=np.frombuffer(header, np.uint8))
     for bad, words in ((truncated, "not a readable"), (foreign, "no header"), (newer, "newer")):
         with pytest.raises(StateFileError, match=words) as info:
-            type(vocab).load(bad)
+            load_vocabulary(bad)
         assert str(bad) in str(info.value)
 
 

@@ -3,7 +3,7 @@ same word, the same reported leaf and the same match decision, whatever the bloc
 
 import numpy as np
 import pytest
-from keyplaces.types import FeatureTrack
+from keyplaces.core.types import FeatureTrack
 from keyplaces.vocab import VocabularyConfig, build_vocabulary
 from keyplaces.vocab import index as index_module
 from keyplaces.vocab.descriptors import descriptor_vectors

@@ -103,7 +103,7 @@ class BufferedWindowModel:
         return X[:n], ids[:n]
 
     def _checked_gamma(self, update) -> sp.csr_matrix:
-        """Γ of a vocabulary update (keyplaces.types.VocabularyUpdate), checked against this model."""
+        """Γ of a vocabulary update (keyplaces.core.types.VocabularyUpdate), checked against this model."""
         gamma = sp.csr_matrix(update.gamma, dtype=np.float64)
         if gamma.shape != (update.n_words_new, update.n_words_old):
             raise TopicInputError(f"vocabulary update {update.version}: gamma has shape {gamma.shape}, "

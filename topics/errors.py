@@ -1,6 +1,6 @@
 """Errors of the topic stage: a caller's malformed documents or vocabulary updates."""
 
-from keyplaces.errors import KeyplacesError
+from keyplaces.core.errors import KeyplacesError
 
 
 class TopicInputError(KeyplacesError):

@@ -162,7 +162,7 @@ class IncrementalPLSI(BufferedWindowModel):
         return normalise_columns(self.p_z_d_ * lengths[:, None])
 
     def remap_words(self, update) -> IncrementalPLSI:
-        """Apply a vocabulary update Γ (keyplaces.types.VocabularyUpdate): window and pending counts
+        """Apply a vocabulary update Γ (keyplaces.core.types.VocabularyUpdate): window and pending counts
         become X @ gamma.T, p(w|z) becomes gamma @ p(w|z) (merged words' rows add), renormalised."""
         gamma = self._checked_gamma(update)
         remap = lambda X: as_counts(with_n_words(X, update.n_words_old) @ gamma.T)

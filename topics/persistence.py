@@ -1,4 +1,4 @@
-"""IncrementalPLSI's state as plain arrays and JSON metadata (for `keyplaces.state`), and back.
+"""IncrementalPLSI's state as plain arrays and JSON metadata (for `keyplaces.core.state`), and back.
 
 The window's counts X_, its documents' frame ids, p(z|d), p(w|z), the documents still pending (as
 the blocks they were queued in, so the next update stacks exactly the same matrix), the stream
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from keyplaces.state import StateArrays, pack_csr, pack_csr_list
+from keyplaces.core.state import StateArrays, pack_csr, pack_csr_list
 from keyplaces.topics.em import ExpectedCounts, SparseCounts, e_step
 from keyplaces.topics.iplsi import IncrementalPLSI, _KeptEStep
 

@@ -10,7 +10,7 @@ from collections.abc import Iterable
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.types import VocabularyUpdate
+from keyplaces.core.types import VocabularyUpdate
 
 
 def counts_vector(word_ids: np.ndarray, n_words: int) -> sp.csr_matrix:

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from keyplaces.config_base import StrictModel
+from keyplaces.core.config_base import StrictModel
 
 
 class VocabularyConfig(StrictModel):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from keyplaces.errors import KeyplacesError
+from keyplaces.core.errors import KeyplacesError
 
 DESCRIPTOR_BYTES = {"orb": 32, "sift": 128}
 VECTOR_DIMS = {"orb": 256, "sift": 128}

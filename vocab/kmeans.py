@@ -16,8 +16,8 @@ import scipy.sparse as sp
 from sklearn.cluster import MiniBatchKMeans
 from threadpoolctl import threadpool_limits
 
-from keyplaces.errors import StateFileError
-from keyplaces.state import read_npz_with_header
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.state import read_npz_with_header
 from keyplaces.vocab.bow import counts_vector
 from keyplaces.vocab.descriptors import DescriptorError, check_kind, descriptor_vectors
 
@@ -127,23 +127,9 @@ class KMeansVocabulary:
         return vocabulary
 
 
-def training_descriptors(extractor, world_seed: int, frames: int, width: int, height: int) -> np.ndarray:
-    """(N, D) descriptors the front end's `extractor` (keyplaces.slam.features.FeatureExtractor) finds
-    in the left images of `frames` frames of the synthetic office world of `world_seed`."""
-    from keyplaces.datasets import open_sequence
-    from keyplaces.datasets.synthetic.config import SyntheticConfig
-
-    world = SyntheticConfig(seed=world_seed, frames=frames, width=width, height=height)
-    sequence = open_sequence("synthetic", format="synthetic", config=world)
-    blocks = [extractor.extract(frame.left).descriptors for frame in sequence]
-    return np.concatenate(blocks) if blocks else np.zeros((0, extractor.descriptor_size), extractor.descriptor_dtype)
-
-
-def train_kmeans_vocabulary(n_words: int, extractor, world_seed: int, frames: int, width: int, height: int,
+def train_kmeans_vocabulary(n_words: int, descriptors: np.ndarray, descriptor_kind: str,
                             seed: int = 0) -> KMeansVocabulary:
-    """A KMeansVocabulary of n_words learned offline on another synthetic world (see training_descriptors)."""
-    descriptors = training_descriptors(extractor, world_seed, frames, width, height)
-    log.info("k-means vocabulary: %d words from %d descriptors of synthetic world seed %d (%d frames)",
-             n_words, len(descriptors), world_seed, frames)
+    """A KMeansVocabulary of n_words learned offline on (N, D) `descriptors`."""
+    log.info("k-means vocabulary: %d words from %d descriptors", n_words, len(descriptors))
     # One k-means++ start: its cost (n_words x the init sample x the descriptor size) dominates the fit.
-    return KMeansVocabulary(n_words, extractor.kind, seed=seed, n_init=1).fit(descriptors)
+    return KMeansVocabulary(n_words, descriptor_kind, seed=seed, n_init=1).fit(descriptors)

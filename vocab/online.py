@@ -4,7 +4,7 @@ Each feature track becomes an elementary cluster (a leaf). An update adds the tr
 the last one, prunes idle tiny words, and merges words while the local Fisher criterion of their
 neighbourhood grows and their separation stays within match_sigma noise standard deviations
 (`merging.py`); leaves stay under the word they joined, so words only ever merge and old bags of
-words map exactly onto new ones through Γ (`keyplaces.types.VocabularyUpdate`). Frames are indexed
+words map exactly onto new ones through Γ (`keyplaces.core.types.VocabularyUpdate`). Frames are indexed
 top down (`index.py`); when the share of matched features over recent frames falls below
 `match_rate_threshold`, the vocabulary updates itself.
 
@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.types import FeatureTrack, VocabularyUpdate
+from keyplaces.core.types import FeatureTrack, VocabularyUpdate
 from keyplaces.vocab.bow import counts_vector
 from keyplaces.vocab.clusters import ClusterStats, GrowingStats, group_stats
 from keyplaces.vocab.descriptors import VECTOR_DIMS, check_kind, descriptor_vectors
@@ -417,15 +416,3 @@ class OnlineVocabulary:
         if update is not None:
             bow = sp.csr_matrix(update.gamma @ bow.T).T.tocsr()
         return bow, update
-
-    # ----------------------------------------------------------------- persistence
-    def save(self, path: str | Path) -> Path:
-        from keyplaces.vocab.persistence import save_vocabulary
-
-        return save_vocabulary(self, path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> OnlineVocabulary:
-        from keyplaces.vocab.persistence import load_vocabulary
-
-        return load_vocabulary(path)

@@ -14,11 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from keyplaces.errors import StateFileError
-from keyplaces.state import read_npz_with_header
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.state import read_npz_with_header
 from keyplaces.vocab.clusters import ClusterStats
 from keyplaces.vocab.descriptors import DESCRIPTOR_BYTES
 from keyplaces.vocab.fisher import FisherCriterion
+from keyplaces.vocab.online import PENDING_DTYPE, OnlineVocabulary
 from keyplaces.vocab.projection import Projection
 
 FORMAT_NAME = "keyplaces.vocab.OnlineVocabulary"
@@ -40,8 +41,6 @@ def save_vocabulary(vocabulary, path: str | Path) -> Path:
 
 def vocabulary_npz_bytes(vocabulary) -> bytes:
     """The bytes of the `.npz` file `save_vocabulary` writes (a map file embeds them)."""
-    from keyplaces.vocab.online import PENDING_DTYPE
-
     v = vocabulary
     criterion = v.criterion_
     header = {
@@ -99,8 +98,6 @@ def _read(source: Path | bytes, path: Path | str) -> tuple[dict, dict]:
 def load_vocabulary(source: str | Path | bytes, where: str | None = None):
     """Read a vocabulary written by save_vocabulary: a path, or the file's bytes (messages then name
     `where`, the file that holds them)."""
-    from keyplaces.vocab.online import OnlineVocabulary
-
     if not isinstance(source, bytes):
         source = Path(source)
     path = where if where is not None else source

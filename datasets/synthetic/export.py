@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from keyplaces.errors import DatasetError
-from keyplaces.results import atomic_write_bytes, atomic_write_text
-from keyplaces.sequence import Sequence
-from keyplaces.trajectory_io import format_kitti_poses
+from keyplaces.core.atomic_io import atomic_write_bytes, atomic_write_text
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.sequence import Sequence
+from keyplaces.core.trajectory_io import format_kitti_poses
 
 log = logging.getLogger(__name__)
 

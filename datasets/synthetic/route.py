@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import make_interp_spline
 
-from keyplaces.errors import DatasetError
-from keyplaces.trajectory_io import read_kitti_poses
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.trajectory_io import read_kitti_poses
 
 CORNER_RADIUS_M = 1.8
 MAX_TILT_DEG = 30.0

@@ -9,6 +9,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from keyplaces.core.errors import ConfigError
+from keyplaces.core.sequence import Sequence
+from keyplaces.core.types import Calibration, Frame
 from keyplaces.datasets.registry import register
 from keyplaces.datasets.synthetic import lighting
 from keyplaces.datasets.synthetic.config import SyntheticConfig
@@ -17,9 +20,6 @@ from keyplaces.datasets.synthetic.render import Renderer
 from keyplaces.datasets.synthetic.route import level_track, office_track, read_driven_poses, track_to_poses
 from keyplaces.datasets.synthetic.town import build_town
 from keyplaces.datasets.synthetic.world import World
-from keyplaces.errors import ConfigError
-from keyplaces.sequence import Sequence
-from keyplaces.types import Calibration, Frame
 
 log = logging.getLogger(__name__)
 

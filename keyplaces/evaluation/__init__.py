@@ -2,7 +2,7 @@
 metric, revisit ground truth and precision-recall, place segmentation scores, sparsity.
 
 Everything here takes arrays and does no file I/O, except `results_folder`, which reads a
-results folder through keyplaces.trajectory_io and writes `eval.json`, `frame_words` (the file a
+results folder through keyplaces.core.trajectory_io and writes `eval.json`, `frame_words` (the file a
 run keeps for the map-compression evaluation) and `compression_folder`, which writes
 `compression.json` and `compression.png`.
 """

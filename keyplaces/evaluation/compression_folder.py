@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from keyplaces.core.atomic_io import atomic_write_bytes, write_json
 from keyplaces.evaluation.association import associate_by_timestamp
 from keyplaces.evaluation.compression import PairTruth, PoseTruth, compare_maps, run_maps
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.evaluation.errors import EvaluationError
 from keyplaces.evaluation.frame_words import FILE_NAME as FRAME_WORDS_FILE, FrameWords, read_frame_words
 from keyplaces.evaluation.results_folder import ground_truth_for_run, read_json_file, read_yaml_file
-from keyplaces.results import atomic_write_bytes, write_json
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Errors of the evaluation: inputs that cannot be compared, named with what was expected."""
 
-from keyplaces.errors import KeyplacesError
+from keyplaces.core.errors import KeyplacesError
 
 
 class EvaluationError(KeyplacesError):

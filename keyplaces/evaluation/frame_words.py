@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.errors import StateFileError
-from keyplaces.results import atomic_write_bytes
-from keyplaces.state import read_npz_with_header
+from keyplaces.core.atomic_io import atomic_write_bytes
+from keyplaces.core.errors import StateFileError
+from keyplaces.core.state import read_npz_with_header
 
 FILE_NAME = "frame_words.npz"
 FORMAT_NAME = "keyplaces-frame-words"

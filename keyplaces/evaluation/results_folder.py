@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from keyplaces.errors import DatasetError
+from keyplaces.core.atomic_io import write_json
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.trajectory_io import read_kitti_poses, read_trajectory, read_tum_trajectory
+from keyplaces.evaluation.association import associate_by_timestamp
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.evaluation.errors import EvaluationError
-from keyplaces.evaluation.association import associate_by_timestamp
 from keyplaces.evaluation.evaluate import evaluate_place_recognition, evaluate_sparsity, evaluate_trajectory, resolve_alignment
 from keyplaces.evaluation.revisits import revisit_ground_truth
-from keyplaces.results import write_json
-from keyplaces.trajectory_io import read_kitti_poses, read_trajectory, read_tum_trajectory
 
 log = logging.getLogger(__name__)
 

@@ -59,7 +59,7 @@ def documented_yaml(model: BaseModel, title: str | None = None) -> str:
 
 def documented_default_config() -> str:
     """The default `KeyplacesConfig`, documented."""
-    from keyplaces.config import KeyplacesConfig
+    from keyplaces.mapping.config import KeyplacesConfig
 
     return documented_yaml(KeyplacesConfig(), "keyplaces configuration: the defaults. Pass a file with any "
                            "subset of these keys to `keyplaces run -c FILE`.")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keyplaces.errors import ConfigError
+from keyplaces.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +59,7 @@ class LiveView:
         """Log what `MappingSystem.process(frame)` just did: the image and its keypoints, the camera
         pose, the key-places and loop candidates that appeared since the last call.
 
-        frame: keyplaces.types.Frame; odometry: the FrameOdometry process() returned;
+        frame: keyplaces.core.types.Frame; odometry: the FrameOdometry process() returned;
         system: the MappingSystem (read only: keyplaces_, loops, calibration).
         """
         if not self.enabled:

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from keyplaces.core.atomic_io import atomic_write_text
+from keyplaces.core.trajectory_io import read_kitti_poses, read_tum_trajectory
 from keyplaces.evaluation.errors import EvaluationError
 from keyplaces.evaluation.report import kitti_figure, segmentation_rows
 from keyplaces.evaluation.results_folder import (evaluate_results_folder, ground_truth_in_folder, read_json_file,
                                                  read_keyplaces, read_loop_candidates, read_yaml_file)
-from keyplaces.results import atomic_write_text
-from keyplaces.trajectory_io import read_kitti_poses, read_tum_trajectory
 
 log = logging.getLogger(__name__)
 

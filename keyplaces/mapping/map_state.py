@@ -1,4 +1,4 @@
-"""Saving a MappingSystem mid-run to one map file and loading it to continue (`keyplaces.state` format).
+"""Saving a MappingSystem mid-run to one map file and loading it to continue (`keyplaces.core.state` format).
 
 The header holds the resolved config and the calibration, so `load_mapping_system` rebuilds the
 stages with `build_mapping_system` and puts each stage's saved state into them (each stage's
@@ -23,20 +23,21 @@ from pathlib import Path
 import numpy as np
 
 import keyplaces
-from keyplaces.config import config_from_dict
-from keyplaces.errors import ConfigError, KeyplacesError, StateFileError
+from keyplaces.core.errors import ConfigError, KeyplacesError, StateFileError
+from keyplaces.core.state import StateArrays, prefixed, read_state, write_state
+from keyplaces.core.types import Calibration
 from keyplaces.loopclosure.persistence import (DESCRIPTOR_DTYPES, keyframe_data_from_state, keyframe_data_state_arrays,
                                                loop_closer_state_arrays, pack_descriptors, pose_graph_state_arrays,
                                                restore_loop_closer, restore_pose_graph, restore_sparse_graph,
                                                sparse_graph_state_arrays)
 from keyplaces.loopclosure.verification import KeyframeData
+from keyplaces.mapping.config import config_from_dict
+from keyplaces.mapping.system import KeyPlaceRecord, MappingSystem, build_mapping_system
 from keyplaces.places.discovery import WindowSnapshot
 from keyplaces.places.persistence import discovery_state_arrays, restore_discovery
 from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
 from keyplaces.slam.types import STATUSES
-from keyplaces.state import StateArrays, prefixed, read_state, write_state
 from keyplaces.topics.persistence import restore_topic_model, topic_model_state_arrays
-from keyplaces.types import Calibration
 from keyplaces.vocab.persistence import load_vocabulary, vocabulary_npz_bytes
 
 log = logging.getLogger(__name__)
@@ -235,7 +236,6 @@ def check_resume_data(header: dict, sequence, map_path: Path) -> None:
 
 def load_mapping_system(path: str | Path):
     """The MappingSystem saved at `path`, ready to `process` the frames after its last one."""
-    from keyplaces.system import MappingSystem, build_mapping_system
 
     path = Path(path)
     header, arrays = read_state(path)
@@ -298,7 +298,6 @@ def _restore(system, arrays: StateArrays, stages: dict, path: Path) -> None:
     state.pending_keyframes = sys_arrays.get("pending_keyframes", np.int64, (None,)).tolist()
     state.keyframe_frame = {a: b for a, b in sys_arrays.get("keyframe_frame", np.int64, (None, 2)).tolist()}
 
-    from keyplaces.system import KeyPlaceRecord
 
     meta = stages["system"]
     keyplaces_by_id = {k.id: k for k in system.discovery.key_places_}

@@ -14,8 +14,15 @@ from pathlib import Path
 import numpy as np
 
 import keyplaces
-from keyplaces.config import KeyplacesConfig, dump_config
-from keyplaces.errors import ConfigError, StateFileError
+from keyplaces.app.figures import contact_sheet, write_png
+from keyplaces.app.liveview import LiveView
+from keyplaces.app.pointcloud import write_point_cloud
+from keyplaces.app.run_folder import CHECKPOINT_NAME, abandon_staging, prepare_results_folder, replace_run_files
+from keyplaces.core.atomic_io import atomic_write_text, write_json, write_trajectories
+from keyplaces.core.errors import ConfigError, StateFileError
+from keyplaces.core.sequence import Sequence
+from keyplaces.core.timing import StageTimer
+from keyplaces.core.types import Frame
 from keyplaces.datasets import open_sequence
 from keyplaces.datasets.synthetic import contact_sheet as place_contact_sheet
 from keyplaces.evaluation import (
@@ -27,21 +34,14 @@ from keyplaces.evaluation import (
 )
 from keyplaces.evaluation.config import EvaluationConfig
 from keyplaces.evaluation.frame_words import FILE_NAME as FRAME_WORDS_FILE, write_frame_words
-from keyplaces.figures import contact_sheet, write_png
 from keyplaces.loopclosure.closer import LoopCandidate
-from keyplaces.map_state import (check_resume_data, data_source, image_digest, read_map_header,
-                                 save_mapping_system)
-from keyplaces.liveview import LiveView
+from keyplaces.mapping.config import KeyplacesConfig, dump_config
+from keyplaces.mapping.map_state import (check_resume_data, data_source, image_digest, load_mapping_system,
+                                         read_map_header, save_mapping_system)
+from keyplaces.mapping.system import MappingSystem, build_mapping_system
 from keyplaces.places import make_place_discovery
 from keyplaces.places.figures import plot_windows
-from keyplaces.pointcloud import write_point_cloud
-from keyplaces.results import (CHECKPOINT_NAME, abandon_staging, atomic_write_text, prepare_results_folder,
-                               replace_run_files, write_json, write_trajectories)
-from keyplaces.sequence import Sequence
-from keyplaces.system import MappingSystem, build_mapping_system
-from keyplaces.timing import StageTimer
 from keyplaces.topics import make_topic_model
-from keyplaces.types import Frame
 
 log = logging.getLogger(__name__)
 
@@ -63,9 +63,9 @@ class Pipeline:
                  keep_descriptors: bool = False):
         """checkpoint_every: write map.kpmap (atomically) every this many frames and after the
         last frame (before the stages are flushed). resume: a map file to continue from: the frames
-        after its last one are processed (config: pass the map's own, see keyplaces.map_state).
+        after its last one are processed (config: pass the map's own, see keyplaces.mapping.map_state).
 
-        An out_dir that holds an earlier run's files (`keyplaces.results.RUN_FILES`) is refused unless
+        An out_dir that holds an earlier run's files (`keyplaces.app.run_folder.RUN_FILES`) is refused unless
         `overwrite`, or unless `resume` is that folder's own map.kpmap (the run going on). Then the
         new run is written into a folder inside it (`.incoming-*`) and replaces the earlier run's
         files only when it has succeeded: a run that fails leaves the earlier results as they were.
@@ -130,7 +130,7 @@ class Pipeline:
     def process_frames(self) -> None:
         seq = self.sequence
         if self.resume is not None:
-            self.system = MappingSystem.load(self.resume)
+            self.system = load_mapping_system(self.resume)
             if self.system._finished:
                 raise StateFileError(f"{self.resume}: this map was saved after its run finished; it cannot continue")
             log.info("resuming from %s after frame %d", self.resume, self.system.last_frame)

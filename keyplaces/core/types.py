@@ -11,7 +11,7 @@ from enum import Enum
 
 import numpy as np
 
-from keyplaces.errors import CalibrationError
+from keyplaces.core.errors import CalibrationError
 
 
 class SensorKind(str, Enum):

@@ -26,25 +26,27 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.config import KeyplacesConfig
+from keyplaces.core.timing import StageTimer
+from keyplaces.core.types import Calibration, Frame, VocabularyUpdate
+from keyplaces.datasets.synthetic.config import SyntheticConfig
+from keyplaces.datasets.synthetic.sequence import SyntheticSequence
 from keyplaces.evaluation.frame_words import FrameWords
 from keyplaces.loopclosure.closer import KeyPlaceEntry, LoopCandidate, LoopCloser, get_loop_closer
 from keyplaces.loopclosure.config import get_pose_graph
 from keyplaces.loopclosure.posegraph import PoseGraph, SparsePoseGraph
 from keyplaces.loopclosure.verification import KeyframeData
+from keyplaces.mapping.config import KeyplacesConfig
 from keyplaces.places import PlaceDiscovery, make_place_discovery
 from keyplaces.places.discovery import WindowSnapshot
 from keyplaces.places.keyplace import KeyPlace
 from keyplaces.slam import FrontEnd, build_front_end
+from keyplaces.slam.features import build_feature_extractor
 from keyplaces.slam.types import FrameOdometry
-from keyplaces.timing import StageTimer
 from keyplaces.topics import IncrementalPLSI, make_topic_model
-from keyplaces.types import Calibration, Frame, VocabularyUpdate
 from keyplaces.vocab import OnlineVocabulary, build_vocabulary
 from keyplaces.vocab.bow import stack_bags
 
@@ -348,19 +350,6 @@ class MappingSystem:
         """Index of the last frame processed (-1 before the first)."""
         return self.front_end._last_index
 
-    def save(self, path) -> Path:
-        """Write the whole state to one map file (keyplaces.map_state), atomically."""
-        from keyplaces.map_state import save_mapping_system
-
-        return save_mapping_system(self, path)
-
-    @classmethod
-    def load(cls, path) -> MappingSystem:
-        """The system saved at `path`, ready to process the frames after `last_frame`."""
-        from keyplaces.map_state import load_mapping_system
-
-        return load_mapping_system(path)
-
     # ------------------------------------------------------------------ results
 
     @property
@@ -459,12 +448,25 @@ class MappingSystem:
         }
 
 
+def kmeans_training_descriptors(config: KeyplacesConfig) -> np.ndarray:
+    """(N, D) descriptors the front end's feature extractor finds in the left images of another
+    synthetic office world (`vocabulary.kmeans_training_*`): what the static k-means baseline learns."""
+    extractor = build_feature_extractor(config.frontend.features)
+    vocab = config.vocabulary
+    world = SyntheticConfig(seed=vocab.kmeans_training_world_seed, frames=vocab.kmeans_training_frames,
+                            width=vocab.kmeans_training_width, height=vocab.kmeans_training_height)
+    blocks = [extractor.extract(frame.left).descriptors for frame in SyntheticSequence(world)]
+    log.info("k-means training: %d frames of synthetic world seed %d", len(blocks), vocab.kmeans_training_world_seed)
+    return np.concatenate(blocks) if blocks else np.zeros((0, extractor.descriptor_size), extractor.descriptor_dtype)
+
+
 def build_mapping_system(config: KeyplacesConfig, calibration: Calibration,
                          keep_frame_descriptors: bool = False) -> MappingSystem:
     """The MappingSystem of a configuration: each stage from its own config section."""
     front_end = build_front_end(config.frontend, calibration, config.seed)
     descriptor_kind = "sift" if config.frontend.features.kind == "sift" else "orb"
-    vocabulary = build_vocabulary(config.vocabulary, descriptor_kind, config.seed, config.frontend.features)
+    vocabulary = build_vocabulary(config.vocabulary, descriptor_kind, config.seed,
+                                  lambda: kmeans_training_descriptors(config))
     topic_model = make_topic_model(config.topics, config.seed)
     discovery = make_place_discovery(config.places, config.topics.fold_in)
     loop_closer = get_loop_closer(config.loopclosure, calibration)

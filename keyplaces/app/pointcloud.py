@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keyplaces.results import file_mode
+from keyplaces.core.atomic_io import file_mode
 
 
 def import_open3d():

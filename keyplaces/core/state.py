@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.errors import StateFileError
-from keyplaces.results import _json_default, atomic_write_bytes
+from keyplaces.core.atomic_io import _json_default, atomic_write_bytes
+from keyplaces.core.errors import StateFileError
 
 FORMAT_NAME = "keyplaces-map"
 FORMAT_VERSION = 1

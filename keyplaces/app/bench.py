@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from keyplaces.errors import ConfigError
+from keyplaces.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ def resolve_configurations(names: list[str]) -> list[BenchConfiguration]:
 
 def availability(configuration: BenchConfiguration, base_config: dict) -> str | None:
     """None when the system supports the configuration, else why not (its config switch is missing)."""
-    from keyplaces.config import config_from_dict
+    from keyplaces.mapping.config import config_from_dict
 
     if not configuration.overrides:
         return None
@@ -289,11 +289,11 @@ def run_job(job: dict) -> list[dict]:
 
 
 def _run_job(job: dict) -> list[dict]:
-    from keyplaces.config import config_from_dict
+    from keyplaces.mapping.config import config_from_dict
     from keyplaces.evaluation.config import EvaluationConfig
     from keyplaces.evaluation.errors import EvaluationError
     from keyplaces.evaluation.results_folder import evaluate_results_folder, read_keyplaces
-    from keyplaces.pipeline import Pipeline
+    from keyplaces.app.pipeline import Pipeline
 
     configuration = CONFIGURATIONS[job["run_configuration"]]
     settings = merge(job["base_config"], configuration.overrides)
@@ -455,7 +455,7 @@ def write_bench_files(out_dir: Path, rows: list[dict], settings: dict) -> None:
     import csv
     import io
 
-    from keyplaces.results import atomic_write_text, write_json
+    from keyplaces.core.atomic_io import atomic_write_text, write_json
 
     write_json(out_dir / "bench.json", {"settings": settings, "columns": list(COLUMNS),
                                         "timing_columns": sorted(TIMING_COLUMNS),

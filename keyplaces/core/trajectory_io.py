@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from keyplaces.errors import DatasetError
+from keyplaces.core.errors import DatasetError
 
 
 def _text(path: Path) -> str:

@@ -16,8 +16,8 @@ from rich.markup import escape
 from rich.table import Table
 
 import keyplaces
-from keyplaces.errors import KeyplacesError, os_error_message
-from keyplaces.logs import setup_logging
+from keyplaces.core.errors import KeyplacesError, os_error_message
+from keyplaces.core.logs import setup_logging
 
 
 def _type_of_valued_options(self, ctx):
@@ -66,7 +66,7 @@ def _loader_options(calib: Path | None, pairs: list[str] | None) -> dict:
     """`--calib` and `-O KEY=VALUE` pairs -> loader options; VALUE is read as YAML (numbers, true/false)."""
     import yaml
 
-    from keyplaces.errors import ConfigError
+    from keyplaces.core.errors import ConfigError
 
     options = {}
     for pair in pairs or []:
@@ -183,8 +183,8 @@ def run(
     verbose: VerboseOpt = 0,
 ) -> None:
     """Run keyplaces on a sequence and write a results folder."""
-    from keyplaces.config import load_config
-    from keyplaces.pipeline import Pipeline
+    from keyplaces.mapping.config import load_config
+    from keyplaces.app.pipeline import Pipeline
 
     dataset = {k: v for k, v in {"format": format, "start": start, "stride": stride, "limit": limit}.items()
                if v is not None}
@@ -202,7 +202,7 @@ def run(
     timestamped = out is None
     if timestamped:
         out = timestamped_results_dir(Path("results"))
-    from keyplaces.liveview import LiveView
+    from keyplaces.app.liveview import LiveView
 
     live_view = LiveView(enabled=live is not None, sink=live or "spawn")
     result = Pipeline(data if data is not None else Path("synthetic"), out, cfg, progress=progress,
@@ -222,9 +222,9 @@ def _resume_config(resume: Path, config: Path | None, dataset: dict):
     (default 0 and 1) must be the map's, as the frames before its last one must be the same frames;
     --limit is the one given, none for all the frames (check_resume_data refuses one that ends before the
     map's last frame)."""
-    from keyplaces.config import config_from_dict
-    from keyplaces.errors import ConfigError
-    from keyplaces.map_state import read_map_header
+    from keyplaces.mapping.config import config_from_dict
+    from keyplaces.core.errors import ConfigError
+    from keyplaces.mapping.map_state import read_map_header
 
     if config is not None:
         raise ConfigError(f"--resume {resume}: the run continues with the config saved in the map; drop --config")
@@ -289,7 +289,7 @@ def synth(
     """Render the synthetic world into the KITTI layout (images, calib, times, poses, place labels, depth)."""
     from rich.progress import Progress
 
-    from keyplaces.config import load_config
+    from keyplaces.mapping.config import load_config
     from keyplaces.datasets.synthetic import contact_sheet, open_synthetic, write_kitti_layout
 
     given = {"frames": frames, "seed": seed, "route": route, "width": width, "height": height, "areas": areas,
@@ -326,7 +326,7 @@ def eval_results(
     from keyplaces.evaluation.config import EvaluationConfig
     from keyplaces.evaluation.report import evaluation_table, run_figures_table
     from keyplaces.evaluation.results_folder import evaluate_results_folder
-    from keyplaces.results import write_json
+    from keyplaces.core.atomic_io import write_json
 
     if align not in ("auto", "se3", "sim3", "origin", "none"):
         raise typer.BadParameter(f"--align {align!r}: expected auto, se3, sim3, origin or none")
@@ -353,7 +353,7 @@ def report(
     verbose: VerboseOpt = 0,
 ) -> None:
     """Write one self-contained HTML page: trajectory, place recognition, topics, key-places, times, Tables I-II."""
-    from keyplaces.report import build_report
+    from keyplaces.app.report import build_report
 
     console.print(f"written {build_report(results, out, gt, calibration=calib)}")
 
@@ -364,7 +364,7 @@ def _split_list(values: list[str] | None) -> list[str]:
 
 def _seed_list(text: str | None) -> list[int]:
     """"0,1,2" or "0-4" (or both, comma separated) -> world seeds."""
-    from keyplaces.errors import ConfigError
+    from keyplaces.core.errors import ConfigError
 
     seeds = []
     for item in _split_list([text] if text else []):
@@ -398,9 +398,9 @@ def bench(
     verbose: VerboseOpt = 0,
 ) -> None:
     """Run sequences x configurations, print one comparison table, write bench.csv and bench.json."""
-    from keyplaces.bench import (CONFIGURATIONS, bench_table, check_sequences, over_world_seeds, run_bench,
-                                 spread_table, with_world_seeds)
-    from keyplaces.config import load_config
+    from keyplaces.app.bench import (CONFIGURATIONS, bench_table, check_sequences, over_world_seeds, run_bench,
+                                     spread_table, with_world_seeds)
+    from keyplaces.mapping.config import load_config
 
     sequence_list = with_world_seeds(_split_list(sequences) or ["synthetic"], _seed_list(world_seeds))
     check_sequences(sequence_list)
@@ -412,7 +412,7 @@ def bench(
         base = yaml.safe_load(config.read_text()) or {}
     out = out if out is not None else timestamped_results_dir(Path("results") / "bench")
     if out.is_dir() and any(out.iterdir()):
-        from keyplaces.errors import ConfigError
+        from keyplaces.core.errors import ConfigError
 
         raise ConfigError(f"--out {out}: holds an earlier bench (its runs would be refused one by one); "
                           "give another --out")
@@ -440,8 +440,8 @@ def config_command(
     verbose: VerboseOpt = 0,
 ) -> None:
     """Print the configuration: the documented defaults (--dump) or a file resolved over them (-c)."""
-    from keyplaces.config import load_config
-    from keyplaces.config_docs import documented_default_config, documented_yaml
+    from keyplaces.mapping.config import load_config
+    from keyplaces.app.config_docs import documented_default_config, documented_yaml
 
     if config is not None:
         print(documented_yaml(load_config(config), f"{config} resolved over the defaults"), end="")

@@ -12,9 +12,9 @@ from typing import Any
 import yaml
 from pydantic import Field, ValidationError
 
-from keyplaces.config_base import StrictModel
+from keyplaces.core.config_base import StrictModel
+from keyplaces.core.errors import ConfigError
 from keyplaces.datasets.synthetic.config import SyntheticConfig
-from keyplaces.errors import ConfigError
 from keyplaces.loopclosure.config import LoopClosureConfig
 from keyplaces.places.config import PlacesConfig
 from keyplaces.slam.config import FrontEndConfig

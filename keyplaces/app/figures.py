@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from keyplaces.results import atomic_write_bytes
+from keyplaces.core.atomic_io import atomic_write_bytes
 
 
 def caption(tile: np.ndarray, text: str) -> np.ndarray:

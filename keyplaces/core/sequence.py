@@ -7,8 +7,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from keyplaces.errors import DatasetError
-from keyplaces.types import Calibration, Frame
+from keyplaces.core.errors import DatasetError
+from keyplaces.core.types import Calibration, Frame
 
 
 class Sequence(ABC):
