@@ -11,13 +11,14 @@ import traceback
 import numpy as np
 import pytest
 
-from keyplaces.config import load_config
+from keyplaces.app.pipeline import Pipeline
+from keyplaces.core.errors import ConfigError
+from keyplaces.core.types import Frame
 from keyplaces.datasets import open_sequence
-from keyplaces.errors import ConfigError
-from keyplaces.pipeline import Pipeline
-from keyplaces.system import MappingSystem, build_mapping_system
-from keyplaces.types import Frame
-from keyplaces.worker import QueuedWorker
+from keyplaces.mapping.config import load_config
+from keyplaces.mapping.map_state import load_mapping_system, save_mapping_system
+from keyplaces.mapping.system import MappingSystem, build_mapping_system
+from keyplaces.mapping.worker import QueuedWorker
 
 # test_map_state's short stereo world: key-places and loop checks within 80 frames
 CONFIG = {
@@ -53,7 +54,7 @@ def _run(seq, cfg, queue_frames: int | None, mono: bool = False, save_at: int | 
             frame = Frame(index=frame.index, timestamp=frame.timestamp, left=frame.left)
         mapped += system.process(frame).mapped
         if save_at == i + 1:
-            system.save(tmp_path / "mid.kpmap")
+            save_mapping_system(system, tmp_path / "mid.kpmap")
     mapped += system.finish()
     queue = system.back_end_queue_
     return {"outcome": _outcome(system, mapped), "queue": queue}
@@ -105,7 +106,7 @@ def test_a_monocular_back_end_thread_gives_the_one_thread_results():
 def test_a_map_saved_while_the_back_end_runs_holds_every_frame_so_far(world, one_thread, tmp_path):
     cfg, seq = world
     _run(seq, cfg, 8, save_at=35, tmp_path=tmp_path)
-    system = MappingSystem.load(tmp_path / "mid.kpmap")
+    system = load_mapping_system(tmp_path / "mid.kpmap")
     assert system.last_frame == 34 and len(system.state.frame_keyframe) == 35
     system.start_back_end_thread(8)
     mapped = []
@@ -173,7 +174,7 @@ def test_an_interrupted_threaded_run_stops_its_back_end_and_keeps_its_checkpoint
     with pytest.raises(KeyboardInterrupt):
         Pipeline("synthetic", tmp_path / "run", cfg, progress=False, checkpoint_every=20).run()
     assert not any(t.name == "keyplaces back end" for t in threading.enumerate())
-    saved = MappingSystem.load(tmp_path / "run" / "map.kpmap")
+    saved = load_mapping_system(tmp_path / "run" / "map.kpmap")
     assert saved.last_frame == 39 and len(saved.state.frame_keyframe) == 40
     np.testing.assert_array_equal(saved.odometry_trajectory()[0], np.arange(40))
 
@@ -205,5 +206,5 @@ def test_sigterm_ends_a_threaded_run_promptly_and_its_checkpoint_resumes(tmp_pat
         if process.poll() is None:
             process.kill()
     assert process.returncode == 128 + signal.SIGTERM
-    saved = MappingSystem.load(out / "map.kpmap")
+    saved = load_mapping_system(out / "map.kpmap")
     assert (saved.last_frame + 1) % 10 == 0 and len(saved.state.frame_keyframe) == saved.last_frame + 1

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from keyplaces.errors import ConfigError
+from keyplaces.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +57,8 @@ class LiveView:
         """Log what `MappingSystem.process(frame)` just did: the image and its keypoints, the camera
         pose, the key-places and loop checks the frame result brings.
 
-        frame: keyplaces.types.Frame; result: the keyplaces.system.FrameResult process() returned;
-        calibration: the sequence's keyplaces.types.Calibration.
+        frame: keyplaces.core.types.Frame; result: the keyplaces.mapping.system.FrameResult process() returned;
+        calibration: the sequence's keyplaces.core.types.Calibration.
         """
         if not self.enabled:
             return
@@ -70,7 +70,7 @@ class LiveView:
         self.log_mapped(result.mapped)
 
     def log_mapped(self, mapped) -> None:
-        """The key-places and loop checks of the mapped frames (keyplaces.system.MappedFrame; also
+        """The key-places and loop checks of the mapped frames (keyplaces.mapping.system.MappedFrame; also
         what `finish()` returns)."""
         if not self.enabled:
             return

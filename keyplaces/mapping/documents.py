@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from keyplaces.timing import StageTimer
+from keyplaces.core.timing import StageTimer
 from keyplaces.topics.buffer import WindowUpdate
 
 
