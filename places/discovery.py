@@ -8,9 +8,7 @@ Why HDBSCAN is the default: the camera's topic mixture changes gradually from on
 a single Eps that keeps a sparse area's frames together also chains two neighbouring areas through
 the frames between them into one cluster. HDBSCAN is DBSCAN over every Eps at once, keeping each
 cluster at the density where it is most stable, so a bridge of transition frames no longer merges
-two areas. Measured on the default synthetic world, replaying the system's recorded bags (K=10,
-MinPts 5): the frames' classes, each labelled by its majority area in view, reach an ARI of
-0.70 against the area in view with HDBSCAN (min_cluster_size 10), 0.40 with DBSCAN (Eps 0.1).
+two areas (docs/decisions.md gives the figures).
 
 A cluster is not yet a place: the same mixture can come back later in the window (a revisit, or
 noise in between). Classes are therefore contiguous blocks:
@@ -33,10 +31,8 @@ is not selected again. A class that would be selected but runs to the window's n
 deferred: where it ends is not yet seen, and selected now its members would hold off every class a
 later window finds inside them. The next window selects, in its place, the class that holds that
 window's first frame (the deferred class as it goes on, seen a fold-in later), if that class is
-new; only one window's deferral is carried, and `finish()` defers nothing. (Without it, one window's
-class over three areas of the 5-area world, world seed 1, held off every key-place for 450 frames,
-and two area visits had none.) If DBSCAN labels everything noise, the window yields no key-place
-(logged).
+new; only one window's deferral is carried, and `finish()` defers nothing. If DBSCAN labels
+everything noise, the window yields no key-place (logged).
 """
 
 from __future__ import annotations

@@ -27,25 +27,17 @@ class TopicsConfig(StrictModel):
         None, ge=1, description="documents of the initial batch pLSI; None = the window size")
     init_max_iter: int = Field(200, ge=1, description="EM iterations of the initial batch pLSI")
     init_tol: float = Field(1e-6, gt=0, description="relative log-likelihood change ending the initial EM")
-    fold_in_max_iter: int = Field(5, ge=1, description="EM E-steps of steps 2 and 3 (new documents, new words); "
-                                  "5 over-relaxed ones reach about the log-likelihood of 10 plain iterations")
+    fold_in_max_iter: int = Field(5, ge=1, description="EM E-steps of steps 2 and 3 (new documents, new words)")
     fold_in_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending steps 2 and 3")
     window_max_iter: int = Field(2, ge=1, description="EM E-steps on the window in step 4 (the paper: 5-15 "
-                                 "iterations). Each costs about 9 ms at K=50/10k words. With over-relaxed EM, 2 "
-                                 "leave the window's log-likelihood 0.002-0.007 nats per token below 5 plain "
-                                 "iterations, and 3 above them; plain EM capped at 1 lost places "
-                                 "(benchmarks/topics.py ARI at K=20/30/50 x 10k words 0.96/0.72/0.45 -> "
-                                 "0.87/0.68/0.40)")
+                                 "iterations; see docs/decisions.md)")
     window_tol: float = Field(1e-4, gt=0, description="relative log-likelihood change ending step 4")
     precision: Literal["float32", "float64"] = Field(
         "float32", description="arithmetic of the E-step's products (parameters, normalisation and "
         "log-likelihood sums stay float64); float32 halves their memory traffic")
     over_relaxed: bool = Field(
         True, description="steps 2 and 4 by over-relaxed EM (Salakhutdinov & Roweis 2003; each step kept only if the "
-        "log-likelihood does not fall, else EM's plain step). Against plain EM with 5 window and 10 fold-in "
-        "iterations, python3 benchmarks/topics.py --no-lda: a fold-in at K=50 x 5k / 10k words 46 / 68 ms instead "
-        "of 86-93 / 126 (29 / 42 ms since the E-step loops are compiled, topics/kernels.py), ARIs of the grid's 8 rows no lower (K=50 x 5k 0.39 -> 0.56); the README run's "
-        "segmentation ARI 0.456 -> 0.493")
+        "log-likelihood does not fall, else EM's plain step)")
     seed: int | None = Field(None, description="seed of the initial pLSI; None = the run's seed")
 
     @model_validator(mode="after")

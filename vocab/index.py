@@ -5,27 +5,12 @@ in the frozen PCA space (`projection.py`). A feature visits the words whose root
 `root_visit_ratio` of the nearest root's distance (at most `max_visited_words`, the nearest
 first), and takes the word of the nearest leaf of those words.
 
-Why brute force over the roots and not a KD-tree: projected ORB descriptors have no
-low-dimensional structure (the variance is spread over all PCA axes), so a KD-tree query visits
-most of its cells. Measured on the KITTI 06 vocabulary (639 roots, 3,837 leaves, 1,500 features,
-one thread): a cKDTree over the roots in 12 dims took 16 ms per frame, one over the leaves 24 ms
-(8 dims, 30 % exact) to 370 ms (32 dims), while one float32 matrix product against all roots in
-32 dims takes about 1.5 ms. The leaves are then compared only within the visited words (a few
+The roots are searched by brute force (one float32 matrix product against all of them), not a
+KD-tree: projected ORB descriptors spread their variance over all PCA axes, so a tree visits most of
+its cells (docs/decisions.md). The leaves are then compared only within the visited words (a few
 dozen per feature), so the cost grows with the number of words, not of leaves.
 
 The three-sigma match rule is evaluated in the projected space too (see `match_limits`).
-
-Measured (CPU, one thread, 1,500-feature frames, benchmarks/vocab.py, a machine shared with other
-jobs): KITTI 06 (342 words, 2,903 leaves) 2.8 ms median per frame (3.7 before the block search of
-`ForestIndex._visits`), the synthetic world (3,093 words, 18,771 leaves) 7.2 ms (10.6 before).
-Replaying the synthetic world's frames with its final vocabulary: ORB bits 0.1 ms, projection 0.3,
-root search 4.9 (its float32 product alone 2.8), nearest leaves 1.1, bag of words 0.15. So the
-3 ms of issue 5 is on the line on KITTI (2.7-3.5 ms in quiet runs of benchmarks/vocab.py across
-two sessions) and out of reach of an exact search over 3,093 roots: every exact pruning tried leaves nearly all (feature, root) pairs to score (see `_visits`). An approximate
-search does not get there at 99.5 % of words unchanged either (the synthetic world's last frames,
-roots grouped by k-means into 32, the nearest groups probed): 96.3 % of the words are the same
-with 25 % of the roots searched, 98.8 % with 37 %, 99.65 % with 50 %; half the product saves
-~1.4 ms of the 7, so none is offered.
 """
 
 from __future__ import annotations
