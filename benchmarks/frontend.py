@@ -6,8 +6,9 @@ as a share of the distance travelled, ATE after SE(3) (Sim(3) for mono) alignmen
 runs the KITTI relative errors; on the synthetic world, the share of feature-track observations
 within 2 px of the ground-truth correspondence (keyplaces.slam.track_agreement). Numbers are from
 one process on one core (OpenCV and OpenMP set to one thread); the machine may be shared, so
-beside wall-clock milliseconds the CPU milliseconds of the process are printed, which a loaded
-machine does not inflate as much. The synthetic run's peak memory includes the ground-truth depth
+beside wall-clock milliseconds the CPU milliseconds of the front end's thread are printed (keyframes
+and the other frames apart), which a loaded machine does not inflate as much; with --local-mapping
+process, the CPU seconds of the worker that adjusts the keyframes are printed too. The synthetic run's peak memory includes the ground-truth depth
 maps held for scoring the open tracks.
 """
 
@@ -49,10 +50,10 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
     for i in range(len(seq)):
         t0 = time.perf_counter()
         frame = seq[i]
-        t1, c1 = time.perf_counter(), time.process_time()
+        t1, c1 = time.perf_counter(), time.thread_time()
         out = front_end.process(frame)
         per_frame.append(time.perf_counter() - t1)
-        per_frame_cpu.append(time.process_time() - c1)
+        per_frame_cpu.append(time.thread_time() - c1)
         read_s += t1 - t0
         keyframe_flags.append(out.is_keyframe)
         for s, v in out.timing_s.items():
@@ -66,6 +67,12 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
             for index in [k for k in depth if k < oldest]:
                 del depth[index]
     ended = front_end.finish()
+    worker_cpu_s = None
+    if front_end.local_mapper is not None and front_end.local_mapper.mode == "process":
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        front_end.local_mapper.close()
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        worker_cpu_s = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
     if score_against_depth:
         agreements.append(score_tracks(ended, depth, seq.gt_poses, seq.calibration.K))
     agreement = TrackAgreement.combine(agreements)
@@ -84,8 +91,9 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
         "fps_median": float(1e3 / np.median(ms)),
         # CPU time of this process (one thread): what one free core would take, whatever the load
         "median_cpu_ms": float(np.median(cpu_ms)), "mean_cpu_ms": float(cpu_ms.mean()),
-        "median_cpu_ms_non_keyframe": float(np.median(cpu_ms[~is_keyframe])) if (~is_keyframe).any() else None,
-        "median_cpu_ms_keyframe": float(np.median(cpu_ms[is_keyframe])) if is_keyframe.any() else None,
+        "cpu_ms_keyframe": _spread(cpu_ms[is_keyframe]), "cpu_ms_non_keyframe": _spread(cpu_ms[~is_keyframe]),
+        "cpu_ms_all": _spread(cpu_ms),
+        "local_mapping": config.bundle_adjustment.local_mapping, "local_mapping_worker_cpu_s": worker_cpu_s,
         "share": {s: steps[s] / total for s in STEPS},
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "path_m": path,
@@ -120,6 +128,12 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
     return report
 
 
+def _spread(ms: np.ndarray) -> str | None:
+    if len(ms) == 0:
+        return None
+    return f"mean {ms.mean():.1f}, median {np.median(ms):.1f}, p90 {np.percentile(ms, 90):.1f} ({len(ms)} frames)"
+
+
 def scale_per_segment(poses: np.ndarray, gt: np.ndarray, global_scale: float, frames: int = 20) -> list[float]:
     """Mono scale drift: per run of `frames` poses, the estimated path length times the Sim(3) scale
     over the ground-truth path length (1.0 everywhere = no drift)."""
@@ -136,15 +150,21 @@ def main() -> None:
     parser.add_argument("which", nargs="?", default="all", choices=["kitti06", "euroc", "kitti00", "synthetic", "all"])
     parser.add_argument("--synthetic-frames", type=int, default=None,
                         help="frames of the synthetic office route (default: two whole laps, 1,500+ frames)")
+    parser.add_argument("--local-mapping", choices=("immediate", "deferred", "process"), default=None,
+                        help="where the keyframes' local bundle adjustment runs (bundle_adjustment.local_mapping; "
+                             "default: the config's)")
     parser.add_argument("--track-anchor-px", type=float, default=None,
                         help="end a track whose keypoint drifts this far from its first observation's ray "
                              "(tracking.track_anchor_px; default: the config's)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     which = args.which
-    config = FrontEndConfig()
+    overrides = {}
     if args.track_anchor_px is not None:
-        config = FrontEndConfig(tracking={"track_anchor_px": args.track_anchor_px})
+        overrides["tracking"] = {"track_anchor_px": args.track_anchor_px}
+    if args.local_mapping is not None:
+        overrides["bundle_adjustment"] = {"local_mapping": args.local_mapping}
+    config = FrontEndConfig(**overrides)
     if which in ("kitti06", "all"):
         run("KITTI 06 stereo, full resolution", open_sequence(DATA / "kitti" / "sequences" / "06"), config, "se3")
     if which in ("euroc", "all"):

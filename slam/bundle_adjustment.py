@@ -55,6 +55,7 @@ class LocalBundleAdjuster:
         self._stereo_cal = gtsam.Cal3_S2Stereo(fx, fy, 0.0, cx, cy, baseline_m) if baseline_m else None
         self._huber = gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k)
         self._noise_cache: dict[tuple[int, float], object] = {}
+        self._factor_cache: dict[int, dict[int, tuple]] = {}
 
     def _noise(self, dim: int, scale: float):
         key = (dim, round(float(scale), 3))
@@ -74,6 +75,7 @@ class LocalBundleAdjuster:
         keyframe's pose, and the covariance of the link, are defined up to that scale."""
         if len(keyframes) <= n_fixed:
             return None
+        self.forget_factors({kf.id for kf in keyframes})
         obs_count: dict[int, int] = {}
         stereo_count: dict[int, int] = {}
         for kf in keyframes:
@@ -101,19 +103,10 @@ class LocalBundleAdjuster:
             values.insert(key, gtsam.Pose3(kf.T_w_c))
             if i < n_fixed:
                 graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(kf.T_w_c), fixed_noise))
-            features = np.flatnonzero(kf.landmark_ids >= 0)
-            rows = zip(features.tolist(), kf.landmark_ids[features].tolist(), kf.keypoints[features].tolist(),
-                       kf.u_right[features].tolist(), kf.scales[features].tolist())
-            for f, lm, (u, v), ur, scale in rows:
-                if lm not in chosen_set:
-                    continue
-                if self._stereo_cal is not None and not math.isnan(ur):
-                    graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(u, ur, v), self._noise(3, scale),
-                                                          key, landmark_key(lm), self._stereo_cal))
-                else:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(np.array([u, v]), self._noise(2, scale), key,
-                                                                   landmark_key(lm), self._mono_cal))
-                observations.append((kf.id, f, lm))
+            for f, lm, factor in self._factors(kf):
+                if lm in chosen_set:
+                    graph.add(factor)
+                    observations.append((kf.id, f, lm))
         for lm in chosen:
             values.insert(landmark_key(lm), np.asarray(points_w[lm], dtype=np.float64))
         if baseline_sigma_m is not None:
@@ -139,6 +132,38 @@ class LocalBundleAdjuster:
         if want_covariance and len(keyframes) >= 2:
             covariance = self._last_relative_covariance(graph, result, keyframes)
         return BundleAdjustmentResult(poses, points, outliers, covariance, initial_error, final_error)
+
+    def _factors(self, kf: KeyframeRecord) -> list:
+        """(feature, landmark id, factor) of every observation of keyframe kf. A factor is made once
+        per observation and kept while the keyframe is in the window: its measurement does not
+        change (a shifted right column calls forget_factors); an observation whose feature now
+        belongs to another landmark, or a new one, gets a new factor."""
+        cache = self._factor_cache.setdefault(kf.id, {})
+        key = pose_key(kf.id)
+        features = np.flatnonzero(kf.landmark_ids >= 0)
+        out = []
+        for f, lm in zip(features.tolist(), kf.landmark_ids[features].tolist()):
+            entry = cache.get(f)
+            if entry is None or entry[0] != lm:
+                (u, v), ur, scale = kf.keypoints[f].tolist(), float(kf.u_right[f]), float(kf.scales[f])
+                if self._stereo_cal is not None and not math.isnan(ur):
+                    factor = gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(u, ur, v), self._noise(3, scale), key,
+                                                         landmark_key(lm), self._stereo_cal)
+                else:
+                    factor = gtsam.GenericProjectionFactorCal3_S2(np.array([u, v]), self._noise(2, scale), key,
+                                                                  landmark_key(lm), self._mono_cal)
+                entry = cache[f] = (lm, factor)
+            out.append((f, lm, entry[1]))
+        return out
+
+    def forget_factors(self, keep_ids=None) -> None:
+        """Drop the kept factors: all of them (keyframes' measurements changed), or those of keyframes
+        not in keep_ids."""
+        if keep_ids is None:
+            self._factor_cache.clear()
+        else:
+            for kf_id in [k for k in self._factor_cache if k not in keep_ids]:
+                del self._factor_cache[kf_id]
 
     def _outliers(self, keyframes, poses, points, observations) -> list[tuple[int, int]]:
         if not observations:

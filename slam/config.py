@@ -101,6 +101,11 @@ class BundleAdjustmentConfig(StrictModel):
     """Local bundle adjustment over a sliding window of keyframes (GTSAM)."""
 
     enabled: bool = True
+    local_mapping: Literal["immediate", "deferred", "process"] = Field(
+        "immediate", description="immediate: a keyframe's adjustment is computed and applied before the keyframe's "
+        "frame returns; deferred: computed then, applied in the next frame (after its pose is measured, before its "
+        "keyframe decision); process: as deferred, computed in a worker process while the next frame is tracked "
+        "(the same results as deferred)")
     window: int = Field(6, ge=2, description="keyframes optimised together")
     max_iterations: int = Field(8, ge=1)
     pixel_sigma: float = Field(1.0, gt=0.0, description="measurement noise of a keypoint, pixels (level 0)")

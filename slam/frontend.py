@@ -43,6 +43,7 @@ from keyplaces.slam.features import FeatureExtractor, Features
 from keyplaces.slam.geometry import back_project, invert, project, rotation_angle_deg, transform
 from keyplaces.slam.keyframes import KeyframePolicy
 from keyplaces.slam.landmarks import LandmarkStore
+from keyplaces.slam.local_mapping import LocalMapper
 from keyplaces.slam.stereo import DepthMeasurements, StereoMatcher, depth_from_rgbd
 from keyplaces.slam.stereo_offset import DisparityOffsetEstimator
 from keyplaces.slam.tracking import Matches, estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
@@ -92,6 +93,9 @@ class FrontEnd:
         self._last_index = -1
         self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
         self.appearance = AppearanceTracker(config.appearance, config.tracking.min_track_length)
+        mode = config.bundle_adjustment.local_mapping
+        self.local_mapper = None if mode == "immediate" else LocalMapper(adjuster, mode)
+        self._pending_adjustment: tuple[KeyframeRecord, list[int], int] | None = None
         self.disparity_offset = (DisparityOffsetEstimator(config.stereo.min_disparity_offset_px)
                                  if stereo_matcher is not None
                                  and config.stereo.estimate_disparity_offset else None)
@@ -139,7 +143,9 @@ class FrontEnd:
         return result
 
     def finish(self) -> list[FeatureTrack]:
-        """End every open track and return them (those at least min_track_length long)."""
+        """Apply the pending local adjustment, end every open track and return them (those at least
+        min_track_length long)."""
+        self._collect_adjustment()
         return (self.store.end_tracks(list(self.store.active), self.config.tracking.min_track_length)
                 + self.appearance.finish())
 
@@ -233,6 +239,7 @@ class FrontEnd:
         )
 
     def _lose(self, frame, features, points_c, T_w_pred, why: str) -> FrameOdometry:
+        T_w_pred = self._collect_adjustment(T_w_pred)
         status = "predicted" if (self._lost or not self._started) else "lost"
         if status == "lost":
             log.warning("frame %d: tracking lost (%s); segment %d ends", frame.index, why, len(self.segments) - 1)
@@ -369,6 +376,10 @@ class FrontEnd:
                                   features.descriptors[inlier_kps], drifted)
         self._velocity = invert(self._T_w_last) @ T_w_c
         self._T_w_last = T_w_c
+        t6 = time.process_time()
+        T_c_w_tracked = invert(T_w_c)                   # against `positions`, the map before that adjustment
+        T_w_c = self._collect_adjustment(T_w_c)
+        timing["bundle_adjustment"] += time.process_time() - t6
         n_tracked = len(inlier_kps)
         reason = self._keyframe_reason(frame.index, landmark_ids, features, T_w_c)
         timing["tracking"] += time.process_time() - t5
@@ -383,7 +394,7 @@ class FrontEnd:
         points_c = back_project(features.keypoints, depth_m, self.K)
         unknown = ~np.isfinite(points_c[inlier_kps, 2])
         if unknown.any():
-            points_c[inlier_kps[unknown]] = transform(invert(T_w_c), positions[inlier_rows[unknown]]).astype(np.float32)
+            points_c[inlier_kps[unknown]] = transform(T_c_w_tracked, positions[inlier_rows[unknown]]).astype(np.float32)
         if reason is None:
             out = self._output(frame, features, points_c, landmark_ids, T_w_c, "tracked", True, n_tracked=n_tracked)
             out.ended_tracks.extend(ended_here)
@@ -394,7 +405,6 @@ class FrontEnd:
         timing["bookkeeping"] += time.process_time() - t6
         t7 = time.process_time()
         self._adjust(record)
-        self._measure_disparity_offset(record)
         timing["bundle_adjustment"] += time.process_time() - t7
         self._T_w_last = record.T_w_c
         out = self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "tracked", True,
@@ -531,6 +541,8 @@ class FrontEnd:
         record.scales = np.zeros(0, np.float32)
 
     def _adjust(self, record: KeyframeRecord) -> None:
+        """The local bundle adjustment of the window ending at the new keyframe `record`: applied at
+        once ("immediate"), or handed to the local mapper and applied in the next frame."""
         if not self.config.bundle_adjustment.enabled:
             return
         window = [self.keyframes[i] for i in self._window]
@@ -539,7 +551,30 @@ class FrontEnd:
         for kf in window:
             ids.update(int(i) for i in kf.landmark_ids[kf.landmark_ids >= 0])
         points = {i: self.store.landmarks[i].position_w for i in ids if i in self.store.landmarks}
-        result = self.adjuster.optimise(window, points, n_fixed)
+        if self.local_mapper is None:
+            self._apply_adjustment(record, window, n_fixed, self.adjuster.optimise(window, points, n_fixed))
+            self._measure_disparity_offset(record)
+            return
+        self.local_mapper.submit(window, points, n_fixed)
+        self._pending_adjustment = (record, [kf.id for kf in window], n_fixed)
+
+    def _collect_adjustment(self, T_w_c: np.ndarray | None = None) -> np.ndarray | None:
+        """Apply the pending adjustment, if any; T_w_c (a pose measured against the map before it,
+        relative to the adjusted keyframe) comes back moved with that keyframe."""
+        if self._pending_adjustment is None:
+            return T_w_c
+        record, window_ids, n_fixed = self._pending_adjustment
+        self._pending_adjustment = None
+        before = record.T_w_c.copy()
+        result = self.local_mapper.collect()
+        self._apply_adjustment(record, [self.keyframes[i] for i in window_ids], n_fixed, result)
+        self._measure_disparity_offset(record)
+        moved = record.T_w_c @ invert(before)
+        self._T_w_last = moved @ self._T_w_last
+        return None if T_w_c is None else moved @ T_w_c
+
+    def _apply_adjustment(self, record: KeyframeRecord, window: list[KeyframeRecord], n_fixed: int,
+                          result) -> None:
         if result is None:
             return
         for kf_id, T in result.poses.items():
@@ -602,6 +637,8 @@ class FrontEnd:
             self.stereo_matcher.disparity_offset_px = estimator.offset_px
             for kf_id in self._window:
                 self.keyframes[kf_id].u_right += np.float32(change)
+            (self.local_mapper or self.adjuster).forget_factors()
+            self.adjuster.forget_factors()
             log.debug("disparity offset %.3f px", estimator.offset_px)
 
     def _link_covariance(self, record: KeyframeRecord, covariance: np.ndarray) -> np.ndarray:

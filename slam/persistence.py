@@ -105,6 +105,9 @@ def front_end_state_arrays(front_end: FrontEnd) -> tuple[dict[str, np.ndarray], 
         "next_keyframe_id": fe._next_keyframe_id, "next_landmark_id": fe.store._next_id,
         "last_index": fe._last_index,
         "mono_reference": None,
+        # the adjustment handed to the local mapper and not yet applied: its inputs are the saved
+        # window as it is, so the restored front end submits it again
+        "pending_adjustment": None if fe._pending_adjustment is None else fe._pending_adjustment[0].id,
     }
     appearance_arrays, meta["appearance"] = fe.appearance.state_arrays(dtype, dim)
     arrays.update({f"appearance_{name}": value for name, value in appearance_arrays.items()})
@@ -244,4 +247,9 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
             "positions": arrays.get("mono_positions", np.float32, (None, 2)),
             "image": arrays.get("mono_image", np.uint8, (fe.calibration.height, fe.calibration.width)),
         }
+    pending = meta.get("pending_adjustment")
+    if pending is not None:
+        if pending not in fe.keyframes:
+            raise arrays.error(f"front end's pending adjustment is of keyframe {pending}, not among the saved ones")
+        fe._adjust(fe.keyframes[pending])
     return fe

@@ -134,3 +134,56 @@ def test_rgbd_path_on_the_synthetic_depth(synthetic_frames):
     keyframes = [o for o in outputs if o.is_keyframe][1:]
     assert keyframes and all(o.covariance is not None and np.all(np.linalg.eigvalsh(o.covariance) > 0)
                              for o in keyframes)
+
+
+def _run_modes(frames, calibration, mode: str, save_after: int | None = None):
+    """The front end over frames in one local-mapping mode: trajectory, keyframe covariances; with
+    save_after, its state is saved after that frame and a new front end restored from it goes on."""
+    from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
+    from keyplaces.state import StateArrays
+
+    config = FrontEndConfig(bundle_adjustment={"local_mapping": mode})
+    front_end = build_front_end(config, calibration, seed=0)
+    for frame in frames:
+        front_end.process(frame)
+        if save_after is not None and frame.index == save_after:
+            assert front_end._pending_adjustment is not None, "the saved state should hold a pending adjustment"
+            arrays, meta = front_end_state_arrays(front_end)
+            if front_end.local_mapper is not None:
+                front_end.local_mapper.close()
+            front_end = restore_front_end(build_front_end(config, calibration, seed=0),
+                                          StateArrays({k: np.array(v, copy=True) for k, v in arrays.items()}, "saved"),
+                                          meta)
+    front_end.finish()
+    if front_end.local_mapper is not None:
+        front_end.local_mapper.close()
+    _, poses, measured = front_end.trajectory()
+    covariances = [kf.covariance for _, kf in sorted(front_end.keyframes.items())]
+    return poses, measured, covariances
+
+
+@pytest.mark.slow
+def test_local_mapping_in_a_worker_process_gives_the_one_process_results(synthetic_frames):
+    """The keyframes' adjustment computed in a worker process and applied in the next frame gives the
+    trajectory and link covariances of the same schedule computed in this process, run after run;
+    the one-frame delay keeps the accuracy (ATE within the immediate mode's bound)."""
+    seq, frames = synthetic_frames
+    deferred = _run_modes(frames, seq.calibration, "deferred")
+    process = _run_modes(frames, seq.calibration, "process")
+    np.testing.assert_array_equal(deferred[0], process[0])
+    assert len(deferred[2]) == len(process[2]) and all(
+        (a is None and b is None) or np.array_equal(a, b) for a, b in zip(deferred[2], process[2]))
+    assert deferred[1].all()
+    assert absolute_trajectory_error(deferred[0], seq.gt_poses, "se3").stats.rmse <= 0.10
+    immediate = _run_modes(frames, seq.calibration, "immediate")
+    assert not np.array_equal(immediate[0], deferred[0])      # the schedule differs, so the results do
+
+
+@pytest.mark.slow
+def test_a_saved_front_end_resumes_its_pending_adjustment(synthetic_frames):
+    seq, frames = synthetic_frames
+    whole = _run_modes(frames, seq.calibration, "deferred")
+    probe = build_front_end(FrontEndConfig(bundle_adjustment={"local_mapping": "deferred"}), seq.calibration, seed=0)
+    keyframe_frames = [f.index for f in frames if probe.process(f).is_keyframe]
+    resumed = _run_modes(frames, seq.calibration, "deferred", save_after=keyframe_frames[2])
+    np.testing.assert_array_equal(whole[0], resumed[0])
