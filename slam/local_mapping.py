@@ -41,6 +41,9 @@ class AdjustmentKeyframe:
                    record.u_right.copy(), record.scales.copy())
 
 
+_WORKER = "import sys; from keyplaces.slam.local_mapping import _serve; _serve(sys.stdin.buffer, sys.stdout.buffer)"
+
+
 def _serve(stdin, stdout) -> None:
     """The worker: the adjuster's arguments, then jobs until None, each answered with its result."""
     adjuster_args, config = pickle.load(stdin)
@@ -136,10 +139,9 @@ class LocalMapper:
             self._process = None
 
     def _start(self) -> None:
-        # a new interpreter running this module: it does not import the caller's main module, as
+        # a new interpreter serving adjustments: it does not import the caller's main module, as
         # multiprocessing's spawn would
-        self._process = subprocess.Popen([sys.executable, "-m", "keyplaces.slam.local_mapping"],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self._process = subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         a = self.adjuster
         args = (float(a.K[0, 0]), float(a.K[1, 1]), float(a.K[0, 2]), float(a.K[1, 2]), a.baseline_m)
         self._send((args, a.config.model_dump()))
@@ -152,6 +154,3 @@ class LocalMapper:
         except (BrokenPipeError, OSError) as exc:
             raise RuntimeError(f"the local-mapping worker process has stopped ({exc})") from exc
 
-
-if __name__ == "__main__":
-    _serve(sys.stdin.buffer, sys.stdout.buffer)
