@@ -68,7 +68,7 @@ def run(name: str, seq, config: FrontEndConfig, alignment: str, kitti_metric: bo
                 del depth[index]
     ended = front_end.finish()
     worker_cpu_s = None
-    if front_end.local_mapper is not None and front_end.local_mapper.mode == "process":
+    if front_end.local_mapper is not None:
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         front_end.local_mapper.close()
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -150,7 +150,7 @@ def main() -> None:
     parser.add_argument("which", nargs="?", default="all", choices=["kitti06", "euroc", "kitti00", "synthetic", "all"])
     parser.add_argument("--synthetic-frames", type=int, default=None,
                         help="frames of the synthetic office route (default: two whole laps, 1,500+ frames)")
-    parser.add_argument("--local-mapping", choices=("immediate", "deferred", "process"), default=None,
+    parser.add_argument("--local-mapping", choices=("immediate", "process"), default=None,
                         help="where the keyframes' local bundle adjustment runs (bundle_adjustment.local_mapping; "
                              "default: the config's)")
     parser.add_argument("--track-anchor-px", type=float, default=None,

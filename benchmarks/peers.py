@@ -1,5 +1,5 @@
 """keyplaces' front end beside ORB-SLAM3 on the same clips: `python3 benchmarks/peers.py [kitti06|kitti00|both]
-[--orb-vocabulary FILE] [--config FILE] [--disparity-offset]`.
+[--orb-vocabulary FILE] [--config FILE] [--disparity-offset] [--local-mapping MODE]`.
 
 Prints one table: per sequence and system, the frames with a pose, ATE (SE(3) for stereo, Sim(3) for
 mono, over the frames both systems give a pose for), the final-position error as a share of the
@@ -15,7 +15,8 @@ to install it and prints keyplaces alone. It needs a DBoW2 ORB vocabulary in ORB
 Its settings file is written here from the sequence's calibration (ORB-SLAM3's old-style keys,
 2,000 ORB features on 8 levels, far points beyond 40 baselines). CPU time is the whole process's,
 so ORB-SLAM3's tracking, local-mapping and loop-closing threads are all counted; OpenCV, OpenMP and
-BLAS are set to one thread. --disparity-offset runs keyplaces with the stereo pair's disparity offset
+BLAS are set to one thread; with --local-mapping process, the CPU time of keyplaces' worker process
+is added to its own. --disparity-offset runs keyplaces with the stereo pair's disparity offset
 estimated online (frontend.stereo.estimate_disparity_offset), the stereo refinement of every tracked
 frame kept (frontend.tracking.refine_min_inlier_share 0.5) and ORB-SLAM3's 2,000 features.
 """
@@ -29,6 +30,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
+import resource  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -73,6 +75,15 @@ def run_keyplaces(sequence, config: KeyplacesConfig) -> Run:
         front_end.process(frame)
         wall += time.perf_counter() - w0
         cpu += time.process_time() - c0
+    w0 = time.perf_counter()
+    front_end.finish()
+    if front_end.local_mapper is not None:
+        # the worker's CPU time counts as the run's (as ORB-SLAM3's local-mapping thread's does)
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        front_end.local_mapper.close()
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu += after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    wall += time.perf_counter() - w0
     indices, poses, measured = front_end.trajectory()
     return Run("keyplaces", indices[measured], poses[measured], wall, cpu)
 
@@ -140,12 +151,16 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=None, help="keyplaces YAML config (default: the defaults)")
     parser.add_argument("--disparity-offset", action="store_true",
                         help="keyplaces with the disparity offset estimated, the stereo refinement kept, 2,000 features")
+    parser.add_argument("--local-mapping", choices=("immediate", "process"), default=None,
+                        help="where keyplaces adjusts its keyframes (frontend.bundle_adjustment.local_mapping)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    overrides = None
+    overrides = {"frontend": {}}
     if args.disparity_offset:
-        overrides = {"frontend": {"stereo": {"estimate_disparity_offset": True},
-                                  "tracking": {"refine_min_inlier_share": 0.5}, "features": {"n_features": 2000}}}
+        overrides["frontend"].update({"stereo": {"estimate_disparity_offset": True},
+                                      "tracking": {"refine_min_inlier_share": 0.5}, "features": {"n_features": 2000}})
+    if args.local_mapping is not None:
+        overrides["frontend"]["bundle_adjustment"] = {"local_mapping": args.local_mapping}
     config = load_config(args.config, overrides)
     have_orb = importlib.util.find_spec("pyorbslam3") is not None
     if not have_orb:

@@ -101,11 +101,10 @@ class BundleAdjustmentConfig(StrictModel):
     """Local bundle adjustment over a sliding window of keyframes (GTSAM)."""
 
     enabled: bool = True
-    local_mapping: Literal["immediate", "deferred", "process"] = Field(
-        "immediate", description="immediate: a keyframe's adjustment is computed and applied before the keyframe's "
-        "frame returns; deferred: computed then, applied in the next frame (after its pose is measured, before its "
-        "keyframe decision); process: as deferred, computed in a worker process while the next frame is tracked "
-        "(the same results as deferred)")
+    local_mapping: Literal["immediate", "process"] = Field(
+        "immediate", description="immediate: a keyframe's adjustment runs before the keyframe's frame returns; "
+        "process: it runs in a worker process while the caller goes on and the next frame's features are "
+        "extracted, and is applied then, before that frame is tracked (the same results)")
     window: int = Field(6, ge=2, description="keyframes optimised together")
     max_iterations: int = Field(8, ge=1)
     pixel_sigma: float = Field(1.0, gt=0.0, description="measurement noise of a keypoint, pixels (level 0)")

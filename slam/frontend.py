@@ -93,8 +93,7 @@ class FrontEnd:
         self._last_index = -1
         self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
         self.appearance = AppearanceTracker(config.appearance, config.tracking.min_track_length)
-        mode = config.bundle_adjustment.local_mapping
-        self.local_mapper = None if mode == "immediate" else LocalMapper(adjuster, mode)
+        self.local_mapper = LocalMapper(adjuster) if config.bundle_adjustment.local_mapping == "process" else None
         self._pending_adjustment: tuple[KeyframeRecord, list[int], int] | None = None
         self.disparity_offset = (DisparityOffsetEstimator(config.stereo.min_disparity_offset_px)
                                  if stereo_matcher is not None
@@ -113,6 +112,8 @@ class FrontEnd:
         features = self.extractor.extract(frame.left)
         t1 = time.process_time()
         timing["features"] = t1 - t0
+        self._collect_adjustment()
+        timing["bundle_adjustment"] += time.process_time() - t1
         T_w_pred = self._T_w_last @ self._velocity if self._started else np.eye(4)
         if len(features) < self.config.loss.min_features:
             result = self._lose(frame, features, self._no_points(features), T_w_pred, f"{len(features)} keypoints")
@@ -226,7 +227,8 @@ class FrontEnd:
                 n_tracked=0) -> FrameOdometry:
         ref = record if record is not None else self._last_keyframe
         ref_id = ref.id if ref is not None else None
-        T_ref_c = invert(ref.T_w_c) @ T_w_c if ref is not None else T_w_c.copy()
+        # a keyframe is its own reference: exactly the identity, whenever its pose is adjusted
+        T_ref_c = np.eye(4) if record is not None else invert(ref.T_w_c) @ T_w_c if ref is not None else T_w_c.copy()
         self._frame_refs[frame.index] = (ref_id, T_ref_c, measured)
         return FrameOdometry(
             index=frame.index, timestamp=frame.timestamp, T_w_c=T_w_c.copy(), status=status, pose_measured=measured,
@@ -239,7 +241,6 @@ class FrontEnd:
         )
 
     def _lose(self, frame, features, points_c, T_w_pred, why: str) -> FrameOdometry:
-        T_w_pred = self._collect_adjustment(T_w_pred)
         status = "predicted" if (self._lost or not self._started) else "lost"
         if status == "lost":
             log.warning("frame %d: tracking lost (%s); segment %d ends", frame.index, why, len(self.segments) - 1)
@@ -376,10 +377,6 @@ class FrontEnd:
                                   features.descriptors[inlier_kps], drifted)
         self._velocity = invert(self._T_w_last) @ T_w_c
         self._T_w_last = T_w_c
-        t6 = time.process_time()
-        T_c_w_tracked = invert(T_w_c)                   # against `positions`, the map before that adjustment
-        T_w_c = self._collect_adjustment(T_w_c)
-        timing["bundle_adjustment"] += time.process_time() - t6
         n_tracked = len(inlier_kps)
         reason = self._keyframe_reason(frame.index, landmark_ids, features, T_w_c)
         timing["tracking"] += time.process_time() - t5
@@ -394,7 +391,7 @@ class FrontEnd:
         points_c = back_project(features.keypoints, depth_m, self.K)
         unknown = ~np.isfinite(points_c[inlier_kps, 2])
         if unknown.any():
-            points_c[inlier_kps[unknown]] = transform(T_c_w_tracked, positions[inlier_rows[unknown]]).astype(np.float32)
+            points_c[inlier_kps[unknown]] = transform(invert(T_w_c), positions[inlier_rows[unknown]]).astype(np.float32)
         if reason is None:
             out = self._output(frame, features, points_c, landmark_ids, T_w_c, "tracked", True, n_tracked=n_tracked)
             out.ended_tracks.extend(ended_here)
@@ -542,7 +539,8 @@ class FrontEnd:
 
     def _adjust(self, record: KeyframeRecord) -> None:
         """The local bundle adjustment of the window ending at the new keyframe `record`: applied at
-        once ("immediate"), or handed to the local mapper and applied in the next frame."""
+        once ("immediate"), or handed to the local mapper and applied when the next frame's features
+        are extracted ("process")."""
         if not self.config.bundle_adjustment.enabled:
             return
         window = [self.keyframes[i] for i in self._window]
@@ -558,20 +556,20 @@ class FrontEnd:
         self.local_mapper.submit(window, points, n_fixed)
         self._pending_adjustment = (record, [kf.id for kf in window], n_fixed)
 
-    def _collect_adjustment(self, T_w_c: np.ndarray | None = None) -> np.ndarray | None:
-        """Apply the pending adjustment, if any; T_w_c (a pose measured against the map before it,
-        relative to the adjusted keyframe) comes back moved with that keyframe."""
+    def _collect_adjustment(self) -> None:
+        """Apply the adjustment handed to the local mapper at the last keyframe, if any; the last
+        pose (that keyframe's) moves with it. Called before anything reads the map again (the next
+        frame's prediction, finish), so the results are those of "immediate"."""
         if self._pending_adjustment is None:
-            return T_w_c
+            return
         record, window_ids, n_fixed = self._pending_adjustment
         self._pending_adjustment = None
         before = record.T_w_c.copy()
-        result = self.local_mapper.collect()
-        self._apply_adjustment(record, [self.keyframes[i] for i in window_ids], n_fixed, result)
+        self._apply_adjustment(record, [self.keyframes[i] for i in window_ids], n_fixed, self.local_mapper.collect())
         self._measure_disparity_offset(record)
-        moved = record.T_w_c @ invert(before)
-        self._T_w_last = moved @ self._T_w_last
-        return None if T_w_c is None else moved @ T_w_c
+        # the last pose is that keyframe's (it was submitted at the end of the last frame)
+        self._T_w_last = (record.T_w_c if np.array_equal(self._T_w_last, before)
+                          else record.T_w_c @ invert(before) @ self._T_w_last)
 
     def _apply_adjustment(self, record: KeyframeRecord, window: list[KeyframeRecord], n_fixed: int,
                           result) -> None:

@@ -1,14 +1,9 @@
-"""The local bundle adjustment of a keyframe, run where it does not stall the tracking of the next
-frame, with its result applied at a fixed point of the frame sequence (so that a run gives the same
-trajectory however long the adjustment takes).
-
-`FrontEnd` hands each new keyframe's adjustment to a `LocalMapper` and collects the result while
-processing the next frame: after that frame's pose is measured and before its keyframe decision (or
-when it is lost, or at `finish`). "deferred" computes the adjustment at once in this thread (the
-one-process mode, the same results as "process"); "process" computes it in a worker process while
-the next frame is tracked (GTSAM holds the interpreter lock, so a thread would not run beside the
-tracking).
-"""
+"""The local bundle adjustment of a keyframe in a worker process, so that it does not stall the
+frame: `FrontEnd` hands it over at the keyframe and applies its result when the next frame's
+features are extracted, before that frame is tracked, where the one-process mode ("immediate") has
+it too: the results are the same, however long the adjustment takes. GTSAM holds the interpreter lock while
+it optimises, so a thread would not run beside the tracking or the stages behind it; a process
+does. `LocalMapper` with mode "immediate" computes at submit (the one-process path, for tests)."""
 
 from __future__ import annotations
 
@@ -84,10 +79,8 @@ class LocalMapper:
     """One adjustment in flight at most: submit(...) then collect() returns its result (None when
     the adjustment had too few landmarks or failed, as LocalBundleAdjuster.optimise)."""
 
-    def __init__(self, adjuster: LocalBundleAdjuster, mode: str):
+    def __init__(self, adjuster: LocalBundleAdjuster):
         self.adjuster = adjuster
-        self.mode = mode
-        self._result: BundleAdjustmentResult | None = None
         self._pending = False
         self._forget = False
         self._process: subprocess.Popen | None = None
@@ -105,9 +98,6 @@ class LocalMapper:
         if self._pending:
             raise RuntimeError("LocalMapper.submit with an adjustment pending; collect() it first")
         self._pending = True
-        if self.mode != "process":
-            self._result = self.adjuster.optimise(window, points, n_fixed)
-            return
         if self._process is None:
             self._start()
         snapshot = [AdjustmentKeyframe.of(kf) for kf in window]
@@ -120,9 +110,6 @@ class LocalMapper:
         if not self._pending:
             raise RuntimeError("LocalMapper.collect with no adjustment pending")
         self._pending = False
-        if self.mode != "process":
-            result, self._result = self._result, None
-            return result
         try:
             result = pickle.load(self._process.stdout)
         except EOFError as exc:

@@ -164,26 +164,22 @@ def _run_modes(frames, calibration, mode: str, save_after: int | None = None):
 
 @pytest.mark.slow
 def test_local_mapping_in_a_worker_process_gives_the_one_process_results(synthetic_frames):
-    """The keyframes' adjustment computed in a worker process and applied in the next frame gives the
-    trajectory and link covariances of the same schedule computed in this process, run after run;
-    the one-frame delay keeps the accuracy (ATE within the immediate mode's bound)."""
+    """The keyframes' adjustment computed in a worker process, applied when the next frame's features
+    are extracted, gives the trajectory and link covariances of the one-process run exactly."""
     seq, frames = synthetic_frames
-    deferred = _run_modes(frames, seq.calibration, "deferred")
-    process = _run_modes(frames, seq.calibration, "process")
-    np.testing.assert_array_equal(deferred[0], process[0])
-    assert len(deferred[2]) == len(process[2]) and all(
-        (a is None and b is None) or np.array_equal(a, b) for a, b in zip(deferred[2], process[2]))
-    assert deferred[1].all()
-    assert absolute_trajectory_error(deferred[0], seq.gt_poses, "se3").stats.rmse <= 0.10
     immediate = _run_modes(frames, seq.calibration, "immediate")
-    assert not np.array_equal(immediate[0], deferred[0])      # the schedule differs, so the results do
+    process = _run_modes(frames, seq.calibration, "process")
+    np.testing.assert_array_equal(immediate[0], process[0])
+    assert len(immediate[2]) == len(process[2]) > 5
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(immediate[2], process[2]))
+    assert sum(c is not None for c in process[2]) > 5
 
 
 @pytest.mark.slow
 def test_a_saved_front_end_resumes_its_pending_adjustment(synthetic_frames):
     seq, frames = synthetic_frames
-    whole = _run_modes(frames, seq.calibration, "deferred")
-    probe = build_front_end(FrontEndConfig(bundle_adjustment={"local_mapping": "deferred"}), seq.calibration, seed=0)
+    whole = _run_modes(frames, seq.calibration, "immediate")
+    probe = build_front_end(FrontEndConfig(), seq.calibration, seed=0)
     keyframe_frames = [f.index for f in frames if probe.process(f).is_keyframe]
-    resumed = _run_modes(frames, seq.calibration, "deferred", save_after=keyframe_frames[2])
+    resumed = _run_modes(frames, seq.calibration, "process", save_after=keyframe_frames[2])
     np.testing.assert_array_equal(whole[0], resumed[0])
