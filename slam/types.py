@@ -25,6 +25,9 @@ class FrameOdometry:
     T_prev_cur: (4, 4) float64 pose of this keyframe in the previous keyframe's frame (keyframes only);
     covariance: (6, 6) float64 of T_prev_cur, GTSAM order (rotation rad, then translation m), right
     perturbation; linked_by_prior: True when that link is the motion prior across a tracking loss.
+    With bundle_adjustment.local_mapping "process" a keyframe's T_w_c and T_prev_cur are those before
+    its local adjustment and its covariance is None: the adjustment lands in the next frame, on the
+    KeyframeRecord (`FrontEnd.keyframe`), which holds the current ones in either mode.
     """
 
     index: int
