@@ -140,7 +140,7 @@ def _run_modes(frames, calibration, mode: str, save_after: int | None = None):
     """The front end over frames in one local-mapping mode: trajectory, keyframe covariances; with
     save_after, its state is saved after that frame and a new front end restored from it goes on."""
     from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
-    from keyplaces.state import StateArrays
+    from keyplaces.core.state import StateArrays
 
     config = FrontEndConfig(bundle_adjustment={"local_mapping": mode})
     front_end = build_front_end(config, calibration, seed=0)
