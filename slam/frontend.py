@@ -636,7 +636,6 @@ class FrontEnd:
             for kf_id in self._window:
                 self.keyframes[kf_id].u_right += np.float32(change)
             (self.local_mapper or self.adjuster).forget_factors()
-            self.adjuster.forget_factors()
             log.debug("disparity offset %.3f px", estimator.offset_px)
 
     def _link_covariance(self, record: KeyframeRecord, covariance: np.ndarray) -> np.ndarray:
