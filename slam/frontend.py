@@ -44,6 +44,7 @@ from keyplaces.slam.features import FeatureExtractor, Features
 from keyplaces.slam.geometry import back_project, invert, project, rotation_angle_deg, transform
 from keyplaces.slam.keyframes import KeyframePolicy
 from keyplaces.slam.landmarks import LandmarkStore
+from keyplaces.slam.local_mapping import LocalMapper
 from keyplaces.slam.stereo import DepthMeasurements, StereoMatcher, depth_from_rgbd
 from keyplaces.slam.stereo_offset import DisparityOffsetEstimator
 from keyplaces.slam.tracking import Matches, estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
@@ -92,6 +93,8 @@ class FrontEnd:
         self._last_index = -1
         self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
         self.appearance = AppearanceTracker(config.appearance, config.tracking.min_track_length)
+        self.local_mapper = LocalMapper(adjuster) if config.bundle_adjustment.local_mapping == "process" else None
+        self._pending_adjustment: tuple[KeyframeRecord, list[int], int] | None = None
         self.disparity_offset = (DisparityOffsetEstimator(config.stereo.min_disparity_offset_px)
                                  if stereo_matcher is not None
                                  and config.stereo.estimate_disparity_offset else None)
@@ -109,6 +112,8 @@ class FrontEnd:
         features = self.extractor.extract(frame.left)
         t1 = time.process_time()
         timing["features"] = t1 - t0
+        self._collect_adjustment()
+        timing["bundle_adjustment"] += time.process_time() - t1
         T_w_pred = self._T_w_last @ self._velocity if self._started else np.eye(4)
         if len(features) < self.config.loss.min_features:
             result = self._lose(frame, features, self._no_points(features), T_w_pred, f"{len(features)} keypoints")
@@ -139,7 +144,9 @@ class FrontEnd:
         return result
 
     def finish(self) -> list[FeatureTrack]:
-        """End every open track and return them (those at least min_track_length long)."""
+        """Apply the pending local adjustment, end every open track and return them (those at least
+        min_track_length long)."""
+        self._collect_adjustment()
         return (self.store.end_tracks(list(self.store.active), self.config.tracking.min_track_length)
                 + self.appearance.finish())
 
@@ -220,7 +227,8 @@ class FrontEnd:
                 n_tracked=0) -> FrameOdometry:
         ref = record if record is not None else self._last_keyframe
         ref_id = ref.id if ref is not None else None
-        T_ref_c = invert(ref.T_w_c) @ T_w_c if ref is not None else T_w_c.copy()
+        # a keyframe is its own reference: exactly the identity, whenever its pose is adjusted
+        T_ref_c = np.eye(4) if record is not None else invert(ref.T_w_c) @ T_w_c if ref is not None else T_w_c.copy()
         self._frame_refs[frame.index] = (ref_id, T_ref_c, measured)
         return FrameOdometry(
             index=frame.index, timestamp=frame.timestamp, T_w_c=T_w_c.copy(), status=status, pose_measured=measured,
@@ -394,7 +402,6 @@ class FrontEnd:
         timing["bookkeeping"] += time.process_time() - t6
         t7 = time.process_time()
         self._adjust(record)
-        self._measure_disparity_offset(record)
         timing["bundle_adjustment"] += time.process_time() - t7
         self._T_w_last = record.T_w_c
         out = self._output(frame, features, points_c, record.landmark_ids.copy(), record.T_w_c, "tracked", True,
@@ -531,6 +538,9 @@ class FrontEnd:
         record.scales = np.zeros(0, np.float32)
 
     def _adjust(self, record: KeyframeRecord) -> None:
+        """The local bundle adjustment of the window ending at the new keyframe `record`: applied at
+        once ("immediate"), or handed to the local mapper and applied when the next frame's features
+        are extracted ("process")."""
         if not self.config.bundle_adjustment.enabled:
             return
         window = [self.keyframes[i] for i in self._window]
@@ -539,7 +549,30 @@ class FrontEnd:
         for kf in window:
             ids.update(int(i) for i in kf.landmark_ids[kf.landmark_ids >= 0])
         points = {i: self.store.landmarks[i].position_w for i in ids if i in self.store.landmarks}
-        result = self.adjuster.optimise(window, points, n_fixed)
+        if self.local_mapper is None:
+            self._apply_adjustment(record, window, n_fixed, self.adjuster.optimise(window, points, n_fixed))
+            self._measure_disparity_offset(record)
+            return
+        self.local_mapper.submit(window, points, n_fixed)
+        self._pending_adjustment = (record, [kf.id for kf in window], n_fixed)
+
+    def _collect_adjustment(self) -> None:
+        """Apply the adjustment handed to the local mapper at the last keyframe, if any; the last
+        pose (that keyframe's) moves with it. Called before anything reads the map again (the next
+        frame's prediction, finish), so the results are those of "immediate"."""
+        if self._pending_adjustment is None:
+            return
+        record, window_ids, n_fixed = self._pending_adjustment
+        self._pending_adjustment = None
+        before = record.T_w_c.copy()
+        self._apply_adjustment(record, [self.keyframes[i] for i in window_ids], n_fixed, self.local_mapper.collect())
+        self._measure_disparity_offset(record)
+        # the last pose is that keyframe's (it was submitted at the end of the last frame)
+        self._T_w_last = (record.T_w_c if np.array_equal(self._T_w_last, before)
+                          else record.T_w_c @ invert(before) @ self._T_w_last)
+
+    def _apply_adjustment(self, record: KeyframeRecord, window: list[KeyframeRecord], n_fixed: int,
+                          result) -> None:
         if result is None:
             return
         for kf_id, T in result.poses.items():
@@ -602,6 +635,7 @@ class FrontEnd:
             self.stereo_matcher.disparity_offset_px = estimator.offset_px
             for kf_id in self._window:
                 self.keyframes[kf_id].u_right += np.float32(change)
+            (self.local_mapper or self.adjuster).forget_factors()
             log.debug("disparity offset %.3f px", estimator.offset_px)
 
     def _link_covariance(self, record: KeyframeRecord, covariance: np.ndarray) -> np.ndarray:
