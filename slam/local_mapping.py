@@ -1,9 +1,9 @@
 """The local bundle adjustment of a keyframe in a worker process, so that it does not stall the
 frame: `FrontEnd` hands it over at the keyframe and applies its result when the next frame's
 features are extracted, before that frame is tracked, where the one-process mode ("immediate") has
-it too: the results are the same, however long the adjustment takes. GTSAM holds the interpreter lock while
-it optimises, so a thread would not run beside the tracking or the stages behind it; a process
-does. `LocalMapper` with mode "immediate" computes at submit (the one-process path, for tests)."""
+it too: the results are the same, however long the adjustment takes. GTSAM holds the interpreter
+lock while it optimises, so a thread would not run beside the tracking or the stages behind it; a
+process does."""
 
 from __future__ import annotations
 
