@@ -134,3 +134,52 @@ def test_rgbd_path_on_the_synthetic_depth(synthetic_frames):
     keyframes = [o for o in outputs if o.is_keyframe][1:]
     assert keyframes and all(o.covariance is not None and np.all(np.linalg.eigvalsh(o.covariance) > 0)
                              for o in keyframes)
+
+
+def _run_modes(frames, calibration, mode: str, save_after: int | None = None):
+    """The front end over frames in one local-mapping mode: trajectory, keyframe covariances; with
+    save_after, its state is saved after that frame and a new front end restored from it goes on."""
+    from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
+    from keyplaces.core.state import StateArrays
+
+    config = FrontEndConfig(bundle_adjustment={"local_mapping": mode})
+    front_end = build_front_end(config, calibration, seed=0)
+    for frame in frames:
+        front_end.process(frame)
+        if save_after is not None and frame.index == save_after:
+            assert front_end._pending_adjustment is not None, "the saved state should hold a pending adjustment"
+            arrays, meta = front_end_state_arrays(front_end)
+            if front_end.local_mapper is not None:
+                front_end.local_mapper.close()
+            front_end = restore_front_end(build_front_end(config, calibration, seed=0),
+                                          StateArrays({k: np.array(v, copy=True) for k, v in arrays.items()}, "saved"),
+                                          meta)
+    front_end.finish()
+    if front_end.local_mapper is not None:
+        front_end.local_mapper.close()
+    _, poses, measured = front_end.trajectory()
+    covariances = [kf.covariance for _, kf in sorted(front_end.keyframes.items())]
+    return poses, measured, covariances
+
+
+@pytest.mark.slow
+def test_local_mapping_in_a_worker_process_gives_the_one_process_results(synthetic_frames):
+    """The keyframes' adjustment computed in a worker process, applied when the next frame's features
+    are extracted, gives the trajectory and link covariances of the one-process run exactly."""
+    seq, frames = synthetic_frames
+    immediate = _run_modes(frames, seq.calibration, "immediate")
+    process = _run_modes(frames, seq.calibration, "process")
+    np.testing.assert_array_equal(immediate[0], process[0])
+    assert len(immediate[2]) == len(process[2]) > 5
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(immediate[2], process[2]))
+    assert sum(c is not None for c in process[2]) > 5
+
+
+@pytest.mark.slow
+def test_a_saved_front_end_resumes_its_pending_adjustment(synthetic_frames):
+    seq, frames = synthetic_frames
+    whole = _run_modes(frames, seq.calibration, "immediate")
+    probe = build_front_end(FrontEndConfig(), seq.calibration, seed=0)
+    keyframe_frames = [f.index for f in frames if probe.process(f).is_keyframe]
+    resumed = _run_modes(frames, seq.calibration, "process", save_after=keyframe_frames[2])
+    np.testing.assert_array_equal(whole[0], resumed[0])
