@@ -92,6 +92,18 @@ def test_frame_results_hand_back_what_the_system_holds(one_thread):
 
 
 @pytest.mark.slow
+def test_a_back_end_thread_beside_the_front_ends_adjustment_process_gives_the_one_thread_results():
+    """The front end's local bundle adjustment in its worker process (bundle_adjustment.local_mapping
+    process) changes keyframe poses when the next frame arrives; the back end takes them as they
+    stand after each frame either way."""
+    cfg = load_config(None, {**CONFIG, "frontend": {"bundle_adjustment": {"local_mapping": "process"}}})
+    seq = open_sequence("synthetic", "synthetic", config=cfg.synthetic)
+    reference = _run(seq, cfg, None)["outcome"]
+    assert reference["keyplaces"]
+    assert _run(seq, cfg, 3)["outcome"] == reference
+
+
+@pytest.mark.slow
 def test_a_monocular_back_end_thread_gives_the_one_thread_results():
     """Mono: the front end triangulates more points of its window's keyframes as later keyframes
     arrive, while the back end works on earlier frames."""
