@@ -41,10 +41,11 @@ from keyplaces.slam.bundle_adjustment import LocalBundleAdjuster
 from keyplaces.slam.config import FrontEndConfig
 from keyplaces.slam.covisibility import CovisibilityGraph
 from keyplaces.slam.features import FeatureExtractor, Features
-from keyplaces.slam.geometry import back_project, invert, project, rotation_angle_deg, transform
+from keyplaces.slam.geometry import back_project, invert, project, rotation_angle_deg, transform, triangulate
 from keyplaces.slam.keyframes import KeyframePolicy
 from keyplaces.slam.landmarks import LandmarkStore
 from keyplaces.slam.local_mapping import LocalMapper
+from keyplaces.slam.mono_start import MonoReference, two_view_start
 from keyplaces.slam.stereo import DepthMeasurements, StereoMatcher, depth_from_rgbd
 from keyplaces.slam.stereo_offset import DisparityOffsetEstimator
 from keyplaces.slam.tracking import Matches, estimate_pose, match_by_descriptor, projection_search, refine_pose_stereo
@@ -89,7 +90,7 @@ class FrontEnd:
         self._T_w_last = np.eye(4)
         self._velocity = np.eye(4)       # T_prev_cur of the last tracked step
         self._next_keyframe_id = 0
-        self._mono_reference: dict | None = None
+        self._mono_reference: MonoReference | None = None
         self._last_index = -1
         self._recent_left: dict[int, np.ndarray] = {}   # left images of the last track_max_gap + 1 frames
         self.appearance = AppearanceTracker(config.appearance, config.tracking.min_track_length)
@@ -623,8 +624,8 @@ class FrontEnd:
         for k, pairs in sorted(by_keyframe.items()):
             earlier = self.keyframes[k]
             fa, fb = np.array(pairs, np.int64).T
-            X, ok = self._triangulate(earlier.keypoints[fa].astype(np.float64), record.keypoints[fb].astype(np.float64),
-                                      invert(earlier.T_w_c), T_c_w)
+            X, ok = triangulate(earlier.keypoints[fa].astype(np.float64), record.keypoints[fb].astype(np.float64),
+                                invert(earlier.T_w_c), T_c_w, self.K)
             z = transform(T_c_w, X[ok])[:, 2]
             motion.append(bf / z)
             measured.append(record.keypoints[fb[ok], 0] - record.u_right[fb[ok]] + estimator.offset_px)
@@ -686,29 +687,29 @@ class FrontEnd:
         ref = self._mono_reference
         nothing = np.full(len(features), -1, np.int64)
         t0 = time.process_time()
-        chain = self._follow_reference(frame) if ref is not None else None
-        if chain is None or frame.index - ref["frame"].index > cfg.max_init_frames:
+        followed = ref is not None and ref.follow(frame.left, cfg.init_min_inliers)
+        if not followed or frame.index - ref.frame.index > cfg.max_init_frames:
             # (Re)start the reference here: its keypoints are followed frame to frame by KLT until the
             # parallax to it is enough for a two-view start.
-            self._mono_reference = {"frame": frame, "features": features, "T_w_c": T_w_pred,
-                                    "rows": np.arange(len(features)), "positions": features.keypoints.copy(),
-                                    "image": frame.left}
+            self._mono_reference = MonoReference.start(frame, features, T_w_pred)
             self._T_w_last = T_w_pred
             timing["tracking"] += time.process_time() - t0
             status = "predicted" if self._lost else "initializing"
             return self._output(frame, features, points_c, nothing, T_w_pred, status, False)
         # The geometry comes from all followed points; landmarks from those landing on a keypoint.
-        pa = ref["features"].keypoints[chain["rows"]].astype(np.float64)
-        pb = chain["positions"].astype(np.float64)
-        parallax = float(np.median(np.linalg.norm(pa - pb, axis=1)))
         two_view = None
-        if parallax >= cfg.init_min_parallax_px:
-            two_view = self._two_view(pa, pb, frame.index - ref["frame"].index)
+        if ref.parallax_px() >= cfg.init_min_parallax_px:
+            # a restart after a loss keeps the segment's scale: the distance the motion model gives
+            scale = 1.0
+            if self.segments:
+                scale = max(float(np.linalg.norm(self._velocity[:3, 3])) * (frame.index - ref.frame.index), 1e-3)
+            two_view = two_view_start(ref.features.keypoints[ref.rows].astype(np.float64),
+                                      ref.positions.astype(np.float64), self.K, scale, cfg.init_min_inliers)
         if two_view is not None:
             T_cur_ref = two_view[0]
-            ia, ib = self._associate_chain(chain, features)
-            X_ref, good = self._triangulate(ref["features"].keypoints[ia].astype(np.float64),
-                                            features.keypoints[ib].astype(np.float64), np.eye(4), T_cur_ref)
+            ia, ib = ref.associate(features)
+            X_ref, good = triangulate(ref.features.keypoints[ia].astype(np.float64),
+                                      features.keypoints[ib].astype(np.float64), np.eye(4), T_cur_ref, self.K)
             two_view = (T_cur_ref, good, X_ref[good].astype(np.float32)) if good.sum() >= cfg.init_min_inliers else None
         timing["tracking"] += time.process_time() - t0
         if two_view is None:
@@ -716,9 +717,9 @@ class FrontEnd:
             return self._output(frame, features, points_c, nothing, T_w_pred, status, False)
         T_cur_ref, good, X_ref = two_view
         ia, ib = ia[good], ib[good]
-        linked, cov = self._start_segment(ref["frame"].index)
-        T_w_ref = ref["T_w_c"]
-        ref_features = ref["features"]
+        linked, cov = self._start_segment(ref.frame.index)
+        T_w_ref = ref.T_w_c
+        ref_features = ref.features
         ref_points = np.full((len(ref_features), 3), np.nan, np.float32)
         ref_points[ia] = X_ref
         cur_points = points_c.copy()
@@ -727,13 +728,13 @@ class FrontEnd:
         cur_ids = np.full(len(features), -1, np.int64)
         for fa, fb, X in zip(ia, ib, transform(T_w_ref, X_ref.astype(np.float64))):
             lm = self.store.create(X, features.descriptors[fb])
-            lm.observe(ref["frame"].index, ref_features.keypoints[fa], ref_features.descriptors[fa])
+            lm.observe(ref.frame.index, ref_features.keypoints[fa], ref_features.descriptors[fa])
             lm.observe(frame.index, features.keypoints[fb], features.descriptors[fb])
             ref_ids[fa], cur_ids[fb] = lm.id, lm.id
         nan_r = np.full(len(ref_features), np.nan, np.float32)
-        first = self._insert_keyframe(ref["frame"], ref_features, nan_r, ref_points, ref_ids, T_w_ref, linked, cov,
+        first = self._insert_keyframe(ref.frame, ref_features, nan_r, ref_points, ref_ids, T_w_ref, linked, cov,
                                       create_landmarks=False)
-        self._frame_refs[ref["frame"].index] = (first.id, np.eye(4), True)
+        self._frame_refs[ref.frame.index] = (first.id, np.eye(4), True)
         T_w_cur = T_w_ref @ invert(T_cur_ref)
         record = self._insert_keyframe(frame, features, np.full(len(features), np.nan, np.float32), cur_points,
                                        cur_ids, T_w_cur, False, None, create_landmarks=False)
@@ -741,11 +742,11 @@ class FrontEnd:
         self._adjust_two_view(first, record)
         T_cur_ref = invert(record.T_w_c) @ first.T_w_c
         T_w_cur = record.T_w_c
-        steps = max(frame.index - ref["frame"].index, 1)
+        steps = max(frame.index - ref.frame.index, 1)
         self._velocity = _fractional_motion(invert(T_cur_ref), steps)
         self._T_w_last = T_w_cur
         self._mono_reference = None
-        log.info("frame %d: mono map initialised from frame %d with %d points", frame.index, ref["frame"].index,
+        log.info("frame %d: mono map initialised from frame %d with %d points", frame.index, ref.frame.index,
                  len(ia))
         return self._output(frame, features, cur_points, cur_ids, T_w_cur, "initializing", True, record, len(ia))
 
@@ -766,77 +767,6 @@ class FrontEnd:
         for lm_id, p in result.points.items():
             self.store.set_position(lm_id, p)
         second.covariance = result.covariance_last
-
-    def _follow_reference(self, frame: Frame) -> dict | None:
-        """Move the mono reference's surviving keypoints into this frame by pyramidal KLT with a
-        forward-backward check; None when too few survive (the reference must restart)."""
-        ref = self._mono_reference
-        prev = ref["positions"].reshape(-1, 1, 2).astype(np.float32)
-        if len(prev) == 0:
-            return None
-        lk = {"winSize": (21, 21), "maxLevel": 3,
-              "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
-        nxt, status, _ = cv2.calcOpticalFlowPyrLK(ref["image"], frame.left, prev, None, **lk)
-        back, status_back, _ = cv2.calcOpticalFlowPyrLK(frame.left, ref["image"], nxt, None, **lk)
-        fb = np.linalg.norm((back - prev).reshape(-1, 2), axis=1)
-        xy = nxt.reshape(-1, 2)
-        w, h = self.image_size
-        ok = (status.ravel() == 1) & (status_back.ravel() == 1) & (fb < 1.0)
-        ok &= (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
-        if ok.sum() < self.config.mono.init_min_inliers:
-            return None
-        ref["rows"], ref["positions"], ref["image"] = ref["rows"][ok], xy[ok], frame.left
-        return ref
-
-    def _associate_chain(self, chain: dict, features: Features, radius_px: float = 2.0):
-        """Reference keypoint rows and this frame's keypoints paired where a followed point lands
-        within radius_px of a keypoint, one to one: two (M,) int64 arrays. No descriptor check: after
-        many frames of forward motion a corner's ORB descriptor has changed, its KLT track has not."""
-        if len(features) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        dist, nearest = cKDTree(features.keypoints).query(chain["positions"], distance_upper_bound=radius_px)
-        close = np.isfinite(dist)
-        ia, ib = chain["rows"][close], nearest[close].astype(np.int64)
-        unique_b, counts = np.unique(ib, return_counts=True)
-        single = np.isin(ib, unique_b[counts == 1])
-        return ia[single], ib[single]
-
-    def _two_view(self, pa: np.ndarray, pb: np.ndarray, frames_apart: int):
-        """Relative pose and points from an essential matrix; None if too weak."""
-        cfg = self.config.mono
-        E, mask = cv2.findEssentialMat(pa, pb, self.K, cv2.RANSAC, 0.999, 1.0)
-        if E is None or E.shape != (3, 3):
-            return None
-        n, R, t, mask = cv2.recoverPose(E, pa, pb, self.K, mask=mask)
-        if n < cfg.init_min_inliers:
-            return None
-        scale = 1.0
-        if self.segments:
-            scale = max(float(np.linalg.norm(self._velocity[:3, 3])) * frames_apart, 1e-3)
-        T_cur_ref = np.eye(4)
-        T_cur_ref[:3, :3], T_cur_ref[:3, 3] = R, t.ravel() * scale
-        X, ok = self._triangulate(pa, pb, np.eye(4), T_cur_ref)
-        good = ok & (mask.ravel() > 0)
-        if good.sum() < cfg.init_min_inliers:
-            return None
-        return T_cur_ref, good, X[good].astype(np.float32)
-
-    def _triangulate(self, pa, pb, T_a_w, T_b_w, max_error_px: float = 2.0, min_angle_deg: float = 0.5):
-        """Points (M, 3) in world (the frame of T_*_w) seen at pa in a and pb in b, and a (M,) bool mask."""
-        Pa = self.K @ T_a_w[:3]
-        Pb = self.K @ T_b_w[:3]
-        Xh = cv2.triangulatePoints(Pa, Pb, pa.T.astype(np.float64), pb.T.astype(np.float64))
-        w = Xh[3]
-        X = (Xh[:3] / np.where(np.abs(w) > 1e-12, w, 1e-12)).T
-        ok = np.abs(w) > 1e-12
-        for T, p in ((T_a_w, pa), (T_b_w, pb)):
-            uv, z = project(X, T, self.K)
-            ok &= (z > 0) & (np.linalg.norm(uv - p, axis=1) < max_error_px)
-        ca, cb = invert(T_a_w)[:3, 3], invert(T_b_w)[:3, 3]
-        ra, rb = X - ca, X - cb
-        cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
-        ok &= cos < np.cos(np.radians(min_angle_deg))
-        return X, ok
 
     def _triangulate_new(self, prev: KeyframeRecord, cur: KeyframeRecord) -> None:
         """Mono: new landmarks from the new keyframe's unmatched keypoints, matched to those of
@@ -876,7 +806,7 @@ class FrontEnd:
         lines = np.hstack([pa, np.ones((len(pa), 1))]) @ F.T
         dist = np.abs((lines[:, :2] * pb).sum(1) + lines[:, 2]) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)
         epi = dist < 2.0 * cur.scales[fb[ib]]
-        X, ok = self._triangulate(pa, pb, T_a_w, T_b_w)
+        X, ok = triangulate(pa, pb, T_a_w, T_b_w, self.K)
         ok &= epi
         for k in np.flatnonzero(ok):
             f_earlier, f_cur = int(fa[ia[k]]), int(fb[ib[k]])

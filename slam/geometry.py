@@ -70,3 +70,22 @@ def relative_covariance(T_w_a: np.ndarray, T_w_b: np.ndarray, joint_cov: np.ndar
     J = np.hstack([-adjoint(invert(T_a_b)), np.eye(6)])
     cov = J @ joint_cov @ J.T
     return 0.5 * (cov + cov.T)
+
+
+def triangulate(pa: np.ndarray, pb: np.ndarray, T_a_w: np.ndarray, T_b_w: np.ndarray, K: np.ndarray,
+                max_error_px: float = 2.0, min_angle_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Points (M, 3) in world (the frame of T_*_w) seen at pixels pa (M, 2) from a and pb from b, and a
+    (M,) bool mask of those in front of both cameras, reprojecting within max_error_px in both and
+    seen under at least min_angle_deg."""
+    Xh = cv2.triangulatePoints(K @ T_a_w[:3], K @ T_b_w[:3], pa.T.astype(np.float64), pb.T.astype(np.float64))
+    w = Xh[3]
+    X = (Xh[:3] / np.where(np.abs(w) > 1e-12, w, 1e-12)).T
+    ok = np.abs(w) > 1e-12
+    for T, p in ((T_a_w, pa), (T_b_w, pb)):
+        uv, z = project(X, T, K)
+        ok &= (z > 0) & (np.linalg.norm(uv - p, axis=1) < max_error_px)
+    ca, cb = invert(T_a_w)[:3, 3], invert(T_b_w)[:3, 3]
+    ra, rb = X - ca, X - cb
+    cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+    ok &= cos < np.cos(np.radians(min_angle_deg))
+    return X, ok

@@ -19,6 +19,7 @@ from keyplaces.core.types import Frame
 from keyplaces.slam.features import Features
 from keyplaces.slam.frontend import FrontEnd
 from keyplaces.slam.landmarks import Landmark
+from keyplaces.slam.mono_start import MonoReference
 from keyplaces.slam.types import KeyframeRecord
 
 DESCRIPTOR_DTYPES = (np.uint8, np.float32)
@@ -113,11 +114,11 @@ def front_end_state_arrays(front_end: FrontEnd) -> tuple[dict[str, np.ndarray], 
     arrays.update({f"appearance_{name}": value for name, value in appearance_arrays.items()})
     ref = fe._mono_reference
     if ref is not None:
-        frame, features = ref["frame"], ref["features"]
+        frame, features = ref.frame, ref.features
         meta["mono_reference"] = {"frame_index": frame.index, "timestamp": frame.timestamp}
         arrays.update({
-            "mono_frame_left": frame.left, "mono_image": ref["image"], "mono_T_w_c": np.asarray(ref["T_w_c"]),
-            "mono_rows": np.asarray(ref["rows"], np.int64), "mono_positions": np.asarray(ref["positions"], np.float32),
+            "mono_frame_left": frame.left, "mono_image": ref.image, "mono_T_w_c": np.asarray(ref.T_w_c),
+            "mono_rows": np.asarray(ref.rows, np.int64), "mono_positions": np.asarray(ref.positions, np.float32),
             "mono_keypoints": features.keypoints, "mono_octaves": features.octaves, "mono_scales": features.scales,
             "mono_responses": features.responses, "mono_descriptors": features.descriptors,
         })
@@ -240,13 +241,12 @@ def restore_front_end(front_end: FrontEnd, arrays: StateArrays, meta: dict) -> F
                             arrays.get("mono_scales", np.float32, (n,)), arrays.get("mono_responses", np.float32, (n,)),
                             arrays.get("mono_descriptors", dtype, (n, dim)))
         left = arrays.get("mono_frame_left", np.uint8, (fe.calibration.height, fe.calibration.width))
-        fe._mono_reference = {
-            "frame": Frame(index=int(mono["frame_index"]), timestamp=float(mono["timestamp"]), left=left),
-            "features": features, "T_w_c": arrays.get("mono_T_w_c", np.float64, (4, 4)),
-            "rows": arrays.get("mono_rows", np.int64, (None,)),
-            "positions": arrays.get("mono_positions", np.float32, (None, 2)),
-            "image": arrays.get("mono_image", np.uint8, (fe.calibration.height, fe.calibration.width)),
-        }
+        fe._mono_reference = MonoReference(
+            frame=Frame(index=int(mono["frame_index"]), timestamp=float(mono["timestamp"]), left=left),
+            features=features, T_w_c=arrays.get("mono_T_w_c", np.float64, (4, 4)),
+            rows=arrays.get("mono_rows", np.int64, (None,)),
+            positions=arrays.get("mono_positions", np.float32, (None, 2)),
+            image=arrays.get("mono_image", np.uint8, (fe.calibration.height, fe.calibration.width)))
     pending = meta.get("pending_adjustment")
     if pending is not None:
         if pending not in fe.keyframes:

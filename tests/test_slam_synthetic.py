@@ -183,3 +183,33 @@ def test_a_saved_front_end_resumes_its_pending_adjustment(synthetic_frames):
     keyframe_frames = [f.index for f in frames if probe.process(f).is_keyframe]
     resumed = _run_modes(frames, seq.calibration, "process", save_after=keyframe_frames[2])
     np.testing.assert_array_equal(whole[0], resumed[0])
+
+
+def test_a_mono_start_saved_while_pending_resumes_to_the_uninterrupted_trajectory(synthetic_frames):
+    """A monocular front end saved while its reference frame waits for parallax (the KLT-followed
+    keypoints, not yet a map) restarts from the restored reference: the same start, the same poses."""
+    from keyplaces.core.state import StateArrays
+    from keyplaces.core.types import Frame
+    from keyplaces.slam.persistence import front_end_state_arrays, restore_front_end
+
+    seq, frames = synthetic_frames
+    calibration = replace(seq.calibration, baseline_m=None)
+    mono = [Frame(index=f.index, timestamp=f.timestamp, left=f.left) for f in frames[:30]]
+
+    def run(save_after=None):
+        front_end = build_front_end(FrontEndConfig(), calibration, seed=0)
+        for frame in mono:
+            front_end.process(frame)
+            if frame.index == save_after:
+                assert front_end._mono_reference is not None, "the start should still be pending here"
+                arrays, meta = front_end_state_arrays(front_end)
+                front_end = restore_front_end(build_front_end(FrontEndConfig(), calibration, seed=0),
+                                              StateArrays({k: np.array(v, copy=True) for k, v in arrays.items()},
+                                                          "saved"), meta)
+        front_end.finish()
+        return front_end.trajectory()
+
+    uninterrupted, resumed = run(), run(save_after=1)
+    assert uninterrupted[2][-10:].all()  # the start happened: the last frames have measured poses
+    np.testing.assert_array_equal(uninterrupted[0], resumed[0])
+    np.testing.assert_array_equal(uninterrupted[1], resumed[1])
