@@ -425,8 +425,15 @@ class MappingSystem:
             with self.loop_timer.stage("graph_update"):
                 self.graph.update()
 
+    def _keyframe_state(self, kf_id: int) -> KeyframeState:
+        """A keyframe as the back end reads it: from the frame's copy of the newest keyframes, or for
+        an older one (a pending keyframe waits for newer ones, or a key-place adds it later, and the
+        mono start makes two at once) from the front end, which no longer changes it."""
+        state = self._front_keyframes.get(kf_id)
+        return state if state is not None else KeyframeState.of(self.front_end.keyframe(kf_id))
+
     def _add_keyframe_to_graph(self, kf_id: int) -> None:
-        record = self._front_keyframes[kf_id]
+        record = self._keyframe_state(kf_id)
         in_graph = self.state.keyframes_in_graph
         if not in_graph:
             if self.sparse:
@@ -435,7 +442,7 @@ class MappingSystem:
                 self.graph.add_node(kf_id, record.T_w_c)
             in_graph.append(kf_id)
             return
-        previous = self._front_keyframes[in_graph[-1]]
+        previous = self._keyframe_state(in_graph[-1])
         if record.linked_by_prior:
             T_prev_cur = record.T_prev_cur
         else:
