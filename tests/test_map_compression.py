@@ -15,17 +15,22 @@ LAP_FRAMES = PLACES * FRAMES_PER_PLACE  # one frame per metre on a 200 m circle
 N_WORDS, SHARED_WORDS = 2 * LAP_FRAMES, 50
 
 
-def circle_route():
-    """LAPS laps of a 200 m circle, a frame a metre; the camera looks along the direction of travel."""
-    n = LAP_FRAMES * LAPS
-    angle = 2 * np.pi * np.arange(n) / LAP_FRAMES
-    radius = LAP_FRAMES / (2 * np.pi)
+def circle_poses(n: int, lap: int) -> np.ndarray:
+    """(n, 4, 4) poses a metre apart round a circle of `lap` metres; the camera looks along the
+    direction of travel."""
+    angle = 2 * np.pi * np.arange(n) / lap
+    radius = lap / (2 * np.pi)
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, 0, 3], poses[:, 2, 3] = radius * np.cos(angle), radius * np.sin(angle)
     forward = np.stack([-np.sin(angle), np.zeros(n), np.cos(angle)], axis=1)
     down = np.tile([0.0, 1.0, 0.0], (n, 1))
     poses[:, :3, 2], poses[:, :3, 1], poses[:, :3, 0] = forward, down, np.cross(down, forward)
     return poses
+
+
+def circle_route():
+    """LAPS laps of a 200 m circle, a frame a metre."""
+    return circle_poses(LAP_FRAMES * LAPS, LAP_FRAMES)
 
 
 def planted_bags(n, rng):
@@ -125,15 +130,8 @@ PLACE_LENGTHS = [6, 30, 12, 40, 8, 24]
 def place_route():
     """(poses (N, 4, 4) a frame per metre along a square-ish loop, place of each frame (N,), counts (N, W))."""
     place = np.concatenate([np.full(n, p) for p, n in enumerate(PLACE_LENGTHS)] * 2)
-    lap = sum(PLACE_LENGTHS)
     n = len(place)
-    angle = 2 * np.pi * np.arange(n) / lap
-    radius = lap / (2 * np.pi)
-    poses = np.tile(np.eye(4), (n, 1, 1))
-    poses[:, 0, 3], poses[:, 2, 3] = radius * np.cos(angle), radius * np.sin(angle)
-    forward = np.stack([-np.sin(angle), np.zeros(n), np.cos(angle)], axis=1)
-    down = np.tile([0.0, 1.0, 0.0], (n, 1))
-    poses[:, :3, 2], poses[:, :3, 1], poses[:, :3, 0] = forward, down, np.cross(down, forward)
+    poses = circle_poses(n, sum(PLACE_LENGTHS))
     rng = np.random.default_rng(1)
     counts = np.zeros((n, 10 * len(PLACE_LENGTHS)))
     for f, p in enumerate(place):
